@@ -1,0 +1,113 @@
+"""The project's calibration file, ``calibration.json``: camera optics plus microlens grid.
+
+Human-readable and versioned::
+
+    {
+      "format": "plenodepth-calibration", "version": 1,
+      "units": {"optics": "mm", "grid": "px", "angles": "rad"},
+      "camera": {"name": ..., "focal_length_mm": ..., ...} | null,
+      "grid": {"image_size": [W, H], "pitch_px": ..., "reference_px": [x, y],
+               "rotation_rad": ..., "orientation": "rows", "type_map": [0, 1, 2],
+               "distortion": [k1, k2], "distortion_centre_px": null, "lens_border_px": 0.0},
+      "source": "where it came from"
+    }
+
+``camera`` is null when only the grid is known (e.g. a vendor XML, which carries no metric model);
+stages that need metric optics then say so. Floats are written with ``repr`` precision, so
+``load(save(c)) == c`` exactly.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..errors import CalibrationError
+from ..grid import MicrolensGrid
+from ..io import atomic_write_json
+from ..optics import Camera
+
+FORMAT_NAME = "plenodepth-calibration"
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Everything needed to interpret a raw image: optics (may be unknown) and grid."""
+
+    grid: MicrolensGrid
+    camera: Camera | None = None
+    source: str = ""
+
+    @classmethod
+    def for_camera(
+        cls, camera: Camera, image_size: tuple[int, int] | None = None
+    ) -> Calibration:
+        """Nominal calibration of a camera preset, on the full sensor or a centred crop."""
+        size = image_size if image_size is not None else camera.sensor_px
+        cam = camera.with_sensor(*size)
+        return cls(grid=MicrolensGrid.for_camera(cam), camera=cam, source=f"nominal {camera.name}")
+
+    def require_camera(self, what: str) -> Camera:
+        """The optics, or a clear error saying that ``what`` needs them."""
+        if self.camera is None:
+            raise CalibrationError(
+                f"{what} needs the camera's metric optics (F, D, B), but this calibration "
+                "holds only the microlens grid; add a 'camera' block to calibration.json "
+                "(see `plenodepth calibrate --help`)"
+            )
+        return self.camera
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT_NAME,
+            "version": FORMAT_VERSION,
+            "units": {"optics": "mm", "grid": "px", "angles": "rad"},
+            "camera": None if self.camera is None else self.camera.to_dict(),
+            "grid": self.grid.to_dict(),
+            "source": self.source,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], where: str = "calibration") -> Calibration:
+        if not isinstance(data, dict) or data.get("format") != FORMAT_NAME:
+            raise CalibrationError(
+                f"{where}: not a plenodepth calibration (missing \"format\": \"{FORMAT_NAME}\"); "
+                "create one with `plenodepth calibrate`"
+            )
+        version = data.get("version")
+        if version != FORMAT_VERSION:
+            raise CalibrationError(
+                f"{where}: calibration format version {version} is not supported "
+                f"(this plenodepth reads version {FORMAT_VERSION})"
+            )
+        try:
+            grid = MicrolensGrid.from_dict(data["grid"])
+            camera = None if data.get("camera") is None else Camera.from_dict(data["camera"])
+        except KeyError as exc:
+            raise CalibrationError(f"{where}: missing {exc} block") from None
+        except CalibrationError as exc:
+            raise CalibrationError(f"{where}: {exc}") from None
+        return cls(grid=grid, camera=camera, source=str(data.get("source", "")))
+
+
+def save_calibration(calibration: Calibration, path: str | os.PathLike[str]) -> None:
+    """Write ``calibration.json`` atomically."""
+    atomic_write_json(path, calibration.to_dict())
+
+
+def load_calibration(path: str | os.PathLike[str]) -> Calibration:
+    """Read ``calibration.json``; errors name the file and what is wrong."""
+    path = Path(path)
+    if not path.is_file():
+        raise CalibrationError(
+            f"{path}: calibration file not found; create it with `plenodepth calibrate`"
+        )
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CalibrationError(f"{path}: not valid JSON ({exc})") from None
+    return Calibration.from_dict(data, where=str(path))

@@ -1,0 +1,1 @@
+"""Sub-commands of the ``plenodepth`` CLI, one module each."""
