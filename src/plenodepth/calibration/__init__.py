@@ -3,5 +3,25 @@
 from __future__ import annotations
 
 from .json_format import Calibration, load_calibration, save_calibration
+from .raytrix import RaytrixCalibration, read_raytrix_calibration, read_raytrix_xml
+from .white import (
+    WhiteCalibration,
+    calibrate_white_image,
+    estimate_lattice,
+    synthetic_white_image,
+    white_image_grid,
+)
 
-__all__ = ["Calibration", "load_calibration", "save_calibration"]
+__all__ = [
+    "Calibration",
+    "RaytrixCalibration",
+    "WhiteCalibration",
+    "calibrate_white_image",
+    "estimate_lattice",
+    "load_calibration",
+    "read_raytrix_calibration",
+    "read_raytrix_xml",
+    "save_calibration",
+    "synthetic_white_image",
+    "white_image_grid",
+]
