@@ -1,0 +1,103 @@
+"""``plenodepth stacks``: build and inspect flower-stack training sets."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "build flower-stack training sets from capture folders"
+DESCRIPTION = """\
+plenodepth stacks build CAPTURES_DIR --out DATASET
+    Demosaic every capture under CAPTURES_DIR (folders holding raw.png, calibration.json and
+    depth_gt.npy), cut a flower stack (centre micro-image plus 1 or 2 rings of neighbours, S x S
+    crops around the micro-image centres) for every lens whose whole stack lies on the sensor,
+    and write uint8 stacks with their depth targets as memory-mappable .npy files. Captures are
+    split image-wise into train and test (deterministic in --split-seed).
+
+plenodepth stacks info DATASET
+    Summarise a built set.
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="stacks_command", metavar="ACTION")
+    b = sub.add_parser("build", help="build a training set from capture folders")
+    b.add_argument("captures", metavar="CAPTURES_DIR", help="folder of capture folders")
+    b.add_argument("--out", required=True, metavar="DATASET", help="output folder")
+    b.add_argument("--rings", type=int, default=1, choices=(0, 1, 2),
+                   help="neighbour rings per stack: 0, 1 (7 lenses, default) or 2 (19)")
+    b.add_argument("--size", type=int, default=23, help="crop size in px, odd (default 23)")
+    b.add_argument("--split-seed", type=int, default=0, help="seed of the train/test split")
+    b.add_argument("--test-fraction", type=float, default=0.2,
+                   help="share of captures in the test split (default 0.2)")
+    b.add_argument("--demosaic", default="auto", choices=("auto", "opencv", "guided"),
+                   help="demosaicing method (default auto: guided when a white image exists)")
+    b.add_argument("--sampling", default="bilinear", choices=("bilinear", "nearest"),
+                   help="sub-pixel crop centres: bilinear resampling (default) or snapping")
+    b.add_argument("--force", action="store_true", help="replace an existing DATASET")
+    b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    i = sub.add_parser("info", help="summarise a built training set")
+    i.add_argument("dataset", metavar="DATASET")
+    parser.set_defaults(_stacks_parser=parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.stacks_command == "build":
+        return _build(args)
+    if args.stacks_command == "info":
+        return _info(args)
+    args._stacks_parser.print_help()
+    return 2
+
+
+def _build(args: argparse.Namespace) -> int:
+    import shlex
+
+    from ..stacks.dataset import BuildConfig, build_dataset, load_dataset_info
+
+    config = BuildConfig(
+        rings=args.rings,
+        size=args.size,
+        split_seed=args.split_seed,
+        test_fraction=args.test_fraction,
+        demosaic_method=args.demosaic,
+        sampling=args.sampling,
+    )
+    out = build_dataset(
+        args.captures,
+        args.out,
+        config,
+        force=args.force,
+        progress=not args.no_progress,
+        command=shlex.join(_canonical_command(args)),
+    )
+    meta = load_dataset_info(out)
+    s = meta["splits"]
+    print(
+        f"wrote {out}: {s['train']['count']} train stacks from {len(s['train']['captures'])} "
+        f"captures, {s['test']['count']} test stacks from {len(s['test']['captures'])}; "
+        f"{meta['channels']} channels of {meta['size']}x{meta['size']} px"
+    )
+    return 0
+
+
+def _canonical_command(args: argparse.Namespace) -> list[str]:
+    """The build command with every option spelled out (reproducible whatever the defaults)."""
+    return [
+        "plenodepth", "stacks", "build", args.captures, "--out", args.out,
+        "--rings", str(args.rings), "--size", str(args.size),
+        "--split-seed", str(args.split_seed), "--test-fraction", repr(args.test_fraction),
+        "--demosaic", args.demosaic, "--sampling", args.sampling,
+    ]  # fmt: skip
+
+
+def _info(args: argparse.Namespace) -> int:
+    from ..stacks.dataset import load_dataset_info
+
+    meta = load_dataset_info(args.dataset)
+    print(f"{args.dataset}: rings {meta['rings']}, size {meta['size']}, {meta['channels']} "
+          f"channels, sampling {meta['sampling']}, camera {meta['camera']}")
+    for split, entry in meta["splits"].items():
+        names = [meta["captures"][i]["name"] for i in entry["captures"]]
+        print(f"  {split}: {entry['count']} stacks from {len(names)} captures: "
+              f"{', '.join(names)}")
+    return 0

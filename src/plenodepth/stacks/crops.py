@@ -1,0 +1,394 @@
+"""Micro-image crops, flower stacks, per-stack depth targets and texture scores.
+
+Crops
+-----
+A crop of size ``S`` (odd, default 23) around a micro-image centre ``(x, y)`` holds the image at
+``(x + i - h, y + j - h)`` for ``i, j = 0..S-1``, ``h = (S - 1) / 2``: its centre pixel ``[h, h]``
+sits on the micro-image centre. Centres are sub-pixel, so there are two ways to read it:
+
+- ``"bilinear"`` (default): resample at the exact positions. Every crop's centre pixel lies exactly
+  on its micro-image centre, so the offset between neighbouring crops is the true lattice offset
+  and a disparity the network reads off a flower stack means the same for every lens. The cost is
+  a slight, position-dependent blur (largest at half-pixel offsets).
+- ``"nearest"``: snap the centre to the nearest pixel, no resampling. Sharp, but each crop is
+  shifted by up to 0.5 px per axis, and two neighbours by up to 1 px relative to each other:
+  at the one-pitch baseline of the r5-like camera 0.1 px of disparity is already 19 mm at 1 m.
+
+Because every pixel of one crop shares the same fractional offset, bilinear resampling is one
+gather of ``(S + 1)^2`` windows plus two per-lens linear blends, all vectorised.
+
+Flower stacks
+-------------
+``stacks[n, 3k:3k+3]`` is the RGB crop around member ``k`` of stack ``n``: ``k = 0`` the centre
+lens, then ring 1 and ring 2 in the documented ``MicrolensGrid.stack_members`` order. Every lens
+crop is gathered once and the stacks index that crop array (no re-sampling per member).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from ..grid import MicrolensGrid
+from .demosaic import DemosaicMethod, demosaic, devignette, white_level
+
+if TYPE_CHECKING:
+    from ..capture import Capture
+
+Sampling = Literal["bilinear", "nearest"]
+
+DEFAULT_SIZE = 23
+DEFAULT_SAMPLING: Sampling = "bilinear"
+#: Lenses blended per chunk: keeps the float32 temporaries in cache (about 2x faster).
+_CHUNK = 256
+#: Fallback texture threshold for the sparse-depth filter (keep stacks scoring at least this):
+#: the 99th percentile of :func:`texture_score` on flat (uniform) micro-images rendered by the
+#: r5-like simulator with its default sensor noise (0.0136 at 50 % grey, 0.0151 at 10 % grey).
+#: It only rejects noise-only micro-images; a trained model's card should set its own.
+DEFAULT_TEXTURE_THRESHOLD = 0.015
+#: Rec. 601 luma weights.
+LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
+
+
+def _check_size(size: int) -> int:
+    size = int(size)
+    if size < 3 or size % 2 == 0:
+        raise ValueError(f"crop size must be odd and >= 3 (a centre pixel), got {size}")
+    return size
+
+
+def _check_sampling(sampling: str) -> None:
+    if sampling not in ("bilinear", "nearest"):
+        raise ValueError(f"sampling must be 'bilinear' or 'nearest', got {sampling!r}")
+
+
+def channels_per_lens(rings: int) -> int:
+    """Lenses in a flower stack of ``rings`` rings: 1, 7 or 19."""
+    return {0: 1, 1: 7, 2: 19}[rings]
+
+
+# --------------------------------------------------------------------------- crops
+def _origins(
+    centres: NDArray[Any], size: int, shape: tuple[int, int], sampling: Sampling
+) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float32], NDArray[np.float32]]:
+    """Top-left window corners (x, y) and fractional weights of every crop."""
+    h = (size - 1) // 2
+    height, width = shape
+    c = np.asarray(centres, dtype=np.float64)
+    if c.ndim != 2 or c.shape[1] != 2:
+        raise ValueError(f"centres must be (N, 2) (x, y), got shape {c.shape}")
+    if sampling == "nearest":
+        x0 = np.floor(c[:, 0] + 0.5).astype(np.intp)
+        y0 = np.floor(c[:, 1] + 0.5).astype(np.intp)
+        zero = np.zeros(len(c), dtype=np.float32)
+        ox, oy, fx, fy = x0 - h, y0 - h, zero, zero
+        hi_x, hi_y = width - size, height - size
+    else:
+        # A centre exactly on the last valid integer keeps weight 1 on the second sample, so
+        # the (S + 1)-wide window never reaches past the image.
+        x0 = np.minimum(np.floor(c[:, 0]).astype(np.intp), width - 2 - h)
+        y0 = np.minimum(np.floor(c[:, 1]).astype(np.intp), height - 2 - h)
+        fx = (c[:, 0] - x0).astype(np.float32)
+        fy = (c[:, 1] - y0).astype(np.float32)
+        ox, oy = x0 - h, y0 - h
+        hi_x, hi_y = width - size - 1, height - size - 1
+    bad = (ox < 0) | (oy < 0) | (ox > hi_x) | (oy > hi_y) | ~np.isfinite(c).all(axis=1)
+    if np.any(bad):
+        raise ValueError(
+            f"{int(bad.sum())} of {len(c)} crops of size {size} reach outside the "
+            f"{width}x{height} image (first at centre {c[np.argmax(bad)].tolist()}); select "
+            "lenses with MicrolensGrid.crop_inside / stack_inside first"
+        )
+    return ox, oy, fx, fy
+
+
+def extract_crops(
+    image: NDArray[Any],
+    centres: NDArray[Any],
+    size: int = DEFAULT_SIZE,
+    sampling: Sampling = DEFAULT_SAMPLING,
+) -> NDArray[Any]:
+    """``(N, C, S, S)`` crops of an ``(H, W)`` or ``(H, W, C)`` image around ``centres`` (N, 2).
+
+    dtype: uint8 in -> uint8 out (bilinear values rounded); any float in -> float32 out; other
+    integer types are kept for ``"nearest"`` and become float32 for ``"bilinear"``.
+    Every crop must lie inside the image (else ValueError).
+    """
+    size = _check_size(size)
+    _check_sampling(sampling)
+    img = image[..., None] if image.ndim == 2 else image
+    if img.ndim != 3:
+        raise ValueError(f"image must be (H, W) or (H, W, C), got shape {image.shape}")
+    if np.issubdtype(img.dtype, np.floating) and img.dtype != np.float32:
+        img = img.astype(np.float32)
+    ox, oy, fx, fy = _origins(centres, size, img.shape[:2], sampling)
+    n, ch = len(ox), img.shape[2]
+    if sampling == "nearest":
+        windows = sliding_window_view(img, (size, size), axis=(0, 1))  # (H', W', C, S, S)
+        # The gather copies whole crop rows (fast); the result is a channels-first view of a
+        # channels-last buffer, made contiguous once.
+        return np.ascontiguousarray(windows[oy, ox])
+    out_dtype = np.uint8 if img.dtype == np.uint8 else np.float32
+    out = np.empty((n, ch, size, size), dtype=out_dtype)
+    windows = sliding_window_view(img, (size + 1, size + 1), axis=(0, 1))
+    for s in range(0, n, _CHUNK):
+        e = min(n, s + _CHUNK)
+        a = windows[oy[s:e], ox[s:e]].transpose(0, 2, 3, 1)  # (n, S+1, S+1, C), contiguous
+        a = a.astype(np.float32, copy=False)
+        wx = fx[s:e, None, None, None]
+        wy = fy[s:e, None, None, None]
+        # (1 - f) a0 + f a1 rather than a0 + f (a1 - a0): exact at f = 0 and at f = 1.
+        tx = a[:, :, :-1] * (1.0 - wx)
+        tx += a[:, :, 1:] * wx
+        blended = tx[:, :-1] * (1.0 - wy)
+        blended += tx[:, 1:] * wy
+        if out_dtype == np.uint8:
+            blended += np.float32(0.5)  # round half up; a convex blend of uint8 stays in range
+        out[s:e] = blended.transpose(0, 3, 1, 2)
+    return out
+
+
+def crop_centre_offsets(
+    centres: NDArray[Any], sampling: Sampling = DEFAULT_SAMPLING
+) -> NDArray[np.float64]:
+    """``(N, 2)`` position of each crop's centre pixel minus the micro-image centre, in px."""
+    _check_sampling(sampling)
+    c = np.asarray(centres, dtype=np.float64)
+    if sampling == "bilinear":
+        return np.zeros_like(c)
+    return np.floor(c + 0.5) - c
+
+
+# --------------------------------------------------------------------------- flower stacks
+def stack_lenses(grid: MicrolensGrid, rings: int = 1, size: int = DEFAULT_SIZE) -> NDArray[np.intp]:
+    """Indices of the lenses whose whole flower stack lies inside the image."""
+    return np.flatnonzero(grid.stack_inside(_check_size(size), rings)).astype(np.intp)
+
+
+def _check_image_grid(image: NDArray[Any], grid: MicrolensGrid, what: str) -> None:
+    h, w = image.shape[:2]
+    if grid.image_size != (w, h):
+        raise ValueError(f"{what} is {w}x{h} but the grid is for {grid.image_size[0]}x"
+                         f"{grid.image_size[1]} images")
+
+
+def flower_stacks(
+    image: NDArray[Any],
+    grid: MicrolensGrid,
+    rings: int = 1,
+    size: int = DEFAULT_SIZE,
+    sampling: Sampling = DEFAULT_SAMPLING,
+    lens_index: NDArray[np.intp] | None = None,
+) -> tuple[NDArray[Any], NDArray[np.intp]]:
+    """Flower stacks ``(N, 3 K, S, S)`` (K = 1, 7, 19 for rings 0, 1, 2) and their lens indices.
+
+    ``image`` is ``(H, W, 3)`` RGB (channels-last) on the grid's pixel grid; stack ``n`` is built
+    around lens ``lens_index[n]`` (default: every lens with ``grid.stack_inside(size, rings)``),
+    whose micro-image centre is ``grid.centres[lens_index[n]]``. dtype as for
+    :func:`extract_crops`: uint8 stays uint8 (the on-disk format), float becomes float32.
+    """
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"flower stacks need an (H, W, 3) RGB image, got shape {image.shape}")
+    _check_image_grid(image, grid, "image")
+    if rings not in (0, 1, 2):
+        raise ValueError(f"rings must be 0, 1 or 2, got {rings}")
+    if lens_index is None:
+        lens_index = stack_lenses(grid, rings, size)
+    lens_index = np.asarray(lens_index, dtype=np.intp)
+    members = grid.stack_members(rings)[lens_index]  # (N, K)
+    if np.any(members < 0):
+        raise ValueError("some requested stacks have members off the image; use stack_lenses")
+    needed, position = np.unique(members, return_inverse=True)
+    crops = extract_crops(image, grid.centres[needed], size, sampling)  # each lens once
+    stacks = np.take(crops, position.reshape(members.shape), axis=0)  # (N, K, 3, S, S)
+    n, k = members.shape
+    return stacks.reshape(n, k * 3, size, size), lens_index
+
+
+# --------------------------------------------------------------------------- targets
+def stack_targets(
+    depth_gt: NDArray[Any],
+    grid: MicrolensGrid,
+    lens_index: NDArray[np.intp],
+    size: int = DEFAULT_SIZE,
+    sampling: Sampling = DEFAULT_SAMPLING,
+) -> tuple[NDArray[np.float32], NDArray[np.bool_], NDArray[np.float32]]:
+    """Depth targets of the stacks around ``lens_index``, sampled exactly like the crops.
+
+    ``depth_gt`` is ``(H, W)`` metres in the natural frame, NaN (or non-positive) where unknown;
+    it shares the sensor's pixel grid, so the crop of the depth map around a micro-image centre is
+    that lens's target. Returns ``target (N, 1, S, S)`` float32 with unknowns set to 0, ``mask
+    (N, 1, S, S)`` (True where every pixel the sample reads is known) and ``centre_depth (N,)``,
+    the value at the micro-image centre (NaN where unknown). Bilinear depth mixes the two sides of
+    a depth edge over one pixel; ``sampling="nearest"`` avoids that but is off-centre by <= 0.5 px.
+    """
+    if depth_gt.ndim != 2:
+        raise ValueError(f"depth_gt must be (H, W), got shape {depth_gt.shape}")
+    _check_image_grid(depth_gt, grid, "depth_gt")
+    depth = depth_gt.astype(np.float32, copy=False)
+    known = np.isfinite(depth) & (depth > 0)
+    filled = np.where(known, depth, np.float32(0.0))
+    centres = grid.centres[np.asarray(lens_index, dtype=np.intp)]
+    both = np.stack([filled, known.astype(np.float32)], axis=-1)
+    crops = extract_crops(both, centres, size, sampling)  # (N, 2, S, S)
+    target = crops[:, :1]
+    # All contributing samples known <=> the blended indicator is 1 (up to rounding).
+    mask = crops[:, 1:] > np.float32(1.0 - 1e-5)
+    target = np.where(mask, target, np.float32(0.0))
+    h = (size - 1) // 2
+    centre = np.where(mask[:, 0, h, h], target[:, 0, h, h], np.float32(np.nan))
+    return target, mask, centre.astype(np.float32)
+
+
+# --------------------------------------------------------------------------- texture
+def texture_score(
+    crops: NDArray[Any],
+    radius: float | None = None,
+    eps: float = 0.02,
+    ignore_zeros: bool = True,
+    smooth_px: float = 0.7,
+) -> NDArray[np.float32]:
+    """Contrast-invariant texture of the centre crop of each stack, ``(N,)`` float32.
+
+    ``crops`` is ``(N, C >= 3, S, S)`` (flower stacks or single crops; channels 0..2, the centre
+    lens, are used) in any scale. The score is the RMS finite-difference gradient of the luma
+    over pixel pairs inside a disc of ``radius`` px (default ``0.75 (S - 1) / 2``) around the
+    crop centre, divided by the disc's mean luma plus ``eps`` (in units of full scale; keeps
+    near-black noise from scoring high). The luma is first smoothed by a Gaussian of
+    ``smooth_px`` (normalised over the valid pixels), which removes much more pixel noise than
+    texture: on simulated flat micro-images it halves the noise floor. Pixels that are exactly 0
+    are skipped when ``ignore_zeros`` (guided demosaicing writes 0 outside the micro-image), so
+    the rim and gaps never count as texture. Unit: 1/px; ~0 for a flat micro-image.
+    """
+    if crops.ndim != 4 or crops.shape[1] < 3:
+        raise ValueError(f"texture_score needs (N, C>=3, S, S) crops, got shape {crops.shape}")
+    s = crops.shape[-1]
+    scale = np.float32(1.0 / 255.0) if crops.dtype == np.uint8 else np.float32(1.0)
+    rgb = crops[:, :3].astype(np.float32, copy=False)
+    luma = np.einsum("ncij,c->nij", rgb, LUMA * scale, dtype=np.float32)
+    half = (s - 1) / 2.0
+    r = 0.75 * half if radius is None else float(radius)
+    yy, xx = np.mgrid[0:s, 0:s].astype(np.float32) - np.float32(half)
+    inside = (xx * xx + yy * yy) <= np.float32(r * r)
+    nonzero = luma != 0 if ignore_zeros else np.ones(luma.shape, dtype=bool)
+    if smooth_px > 0:
+        sig = (0.0, float(smooth_px), float(smooth_px))
+        weight = ndimage.gaussian_filter(nonzero.astype(np.float32), sig, mode="constant")
+        smoothed = ndimage.gaussian_filter(luma * nonzero, sig, mode="constant")
+        luma = np.divide(smoothed, weight, out=np.zeros_like(luma), where=weight > 1e-3)
+    valid = inside[None] & nonzero
+    pair_x = valid[:, :, 1:] & valid[:, :, :-1]
+    pair_y = valid[:, 1:, :] & valid[:, :-1, :]
+    gx = np.diff(luma, axis=2)
+    gy = np.diff(luma, axis=1)
+    energy = (np.where(pair_x, gx * gx, 0).sum(axis=(1, 2)) / np.maximum(pair_x.sum((1, 2)), 1)
+              + np.where(pair_y, gy * gy, 0).sum(axis=(1, 2)) / np.maximum(pair_y.sum((1, 2)), 1))
+    mean = np.where(valid, luma, 0).sum(axis=(1, 2)) / np.maximum(valid.sum(axis=(1, 2)), 1)
+    return (np.sqrt(energy) / (mean + np.float32(eps))).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- capture -> stacks
+def demosaic_capture(
+    capture: Capture, method: DemosaicMethod = "auto"
+) -> NDArray[np.float32]:
+    """The capture's raw image as float32 RGB in [0, 1], devignetted when it has a white image.
+
+    Mosaics go through :func:`plenodepth.stacks.demosaic` (guided by the white image and the grid
+    under ``"auto"``); an already-RGB raw is scaled by its white level and divided by an RGB white.
+    """
+    raw = capture.raw
+    grid = capture.grid
+    if capture.bayer_pattern is None:
+        rgb = raw.astype(np.float32) * np.float32(1.0 / white_level(raw.dtype, capture.bit_depth))
+        if capture.white is not None:
+            rgb = devignette(rgb, capture.white)
+        return rgb
+    return demosaic(
+        raw, capture.white, method, capture.bit_depth, pattern=capture.bayer_pattern, grid=grid
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class StackBatch:
+    """Every flower stack of one capture, ready for the Microlens Depth Network.
+
+    ``stacks`` ``(N, 3 K, S, S)`` (float32 in [0, 1] or uint8), ``lens_index`` ``(N,)`` into the
+    grid, ``centres`` ``(N, 2)`` micro-image centres (x, y) px, ``lens_types`` ``(N,)``,
+    ``texture`` ``(N,)`` (:func:`texture_score`), ``image`` the demosaiced ``(H, W, 3)`` float32.
+    """
+
+    stacks: NDArray[Any]
+    lens_index: NDArray[np.intp]
+    centres: NDArray[np.float64]
+    lens_types: NDArray[np.int64]
+    texture: NDArray[np.float32]
+    image: NDArray[np.float32]
+    rings: int
+    size: int
+    sampling: Sampling
+
+    def __len__(self) -> int:
+        return len(self.lens_index)
+
+    def batches(self, batch_size: int) -> Iterator[slice]:
+        """Slices of at most ``batch_size`` stacks, in order (for chunked inference)."""
+        for s in range(0, len(self), batch_size):
+            yield slice(s, min(len(self), s + batch_size))
+
+
+def to_uint8(x: NDArray[Any]) -> NDArray[np.uint8]:
+    """Float in [0, 1] -> uint8 (round half up, clipped): the on-disk stack format.
+
+    Works in chunks along the first axis so a full capture's float stacks (~360 MB) never need
+    a float temporary of the same size.
+    """
+    out = np.empty(x.shape, dtype=np.uint8)
+    flat_in = x.reshape(len(x), -1) if x.ndim > 1 else x.reshape(1, -1)
+    flat_out = out.reshape(flat_in.shape)
+    step = max(1, (1 << 22) // max(1, flat_in.shape[1]))
+    for s in range(0, flat_in.shape[0], step):
+        y = np.clip(flat_in[s : s + step], 0.0, 1.0).astype(np.float32, copy=False)
+        y *= np.float32(255.0)
+        y += np.float32(0.5)
+        flat_out[s : s + step] = y  # float -> uint8 truncates: with the +0.5, rounds half up
+    return out
+
+
+def capture_stacks(
+    capture: Capture,
+    rings: int = 1,
+    size: int = DEFAULT_SIZE,
+    demosaic_method: DemosaicMethod = "auto",
+    sampling: Sampling = DEFAULT_SAMPLING,
+    dtype: type = np.float32,
+) -> StackBatch:
+    """Raw capture -> demosaiced image -> every complete flower stack, in one call.
+
+    Stacks are resampled from the float image; ``dtype=np.uint8`` quantises the result (so on-disk
+    training stacks and float inference stacks differ only by that rounding).
+    """
+    if dtype not in (np.float32, np.uint8):
+        raise ValueError(f"stack dtype must be float32 or uint8, got {dtype}")
+    image = demosaic_capture(capture, demosaic_method)
+    grid = capture.grid
+    stacks, lens_index = flower_stacks(image, grid, rings, size, sampling)
+    texture = texture_score(stacks[:, :3])
+    if dtype == np.uint8:
+        stacks = to_uint8(stacks)
+    return StackBatch(
+        stacks=stacks,
+        lens_index=lens_index,
+        centres=grid.centres[lens_index],
+        lens_types=grid.types[lens_index],
+        texture=texture,
+        image=image,
+        rings=rings,
+        size=size,
+        sampling=sampling,
+    )
