@@ -18,6 +18,9 @@ from .errors import PlenodepthError
 COMMANDS: tuple[tuple[str, str], ...] = (
     ("demo", "plenodepth.commands.demo"),
     ("calibrate", "plenodepth.commands.calibrate"),
+    ("simulate", "plenodepth.commands.simulate"),
+    ("stacks", "plenodepth.commands.stacks"),
+    ("train", "plenodepth.commands.train"),
 )
 
 

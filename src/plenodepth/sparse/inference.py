@@ -1,0 +1,124 @@
+"""Sparse metric depth from a capture with the Microlens Depth Network."""
+
+from __future__ import annotations
+
+import os
+from importlib import resources
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+
+from ..capture import Capture
+from ..errors import ModelError
+from ..optics import Camera
+from ..sparse_depth import SparseDepth
+from .checkpoint import load_model
+from .model import MicrolensDepthNet
+
+if TYPE_CHECKING:
+    from ..stacks import StackBatch
+
+#: Name of the shipped default model inside ``plenodepth/weights``.
+DEFAULT_MODEL = "mdn-r5-like"
+
+#: Optics that must agree between the training camera and the capture (relative tolerance).
+_OPTICS_KEYS = ("focal_length_mm", "mla_distance_mm", "sensor_distance_mm", "pitch_mm")
+_OPTICS_RTOL = 0.01
+
+
+def default_model_path() -> Path:
+    """The shipped weights for the r5-like camera."""
+    return Path(str(resources.files("plenodepth") / "weights" / f"{DEFAULT_MODEL}.safetensors"))
+
+
+def resolve_model(
+    model: str | os.PathLike[str] | tuple[MicrolensDepthNet, dict[str, Any]] | None,
+    device: str | torch.device = "cpu",
+) -> tuple[MicrolensDepthNet, dict[str, Any]]:
+    """A loaded ``(model, card)`` from a path, an already loaded pair, or the shipped default."""
+    if isinstance(model, tuple):
+        return model
+    path = default_model_path() if model is None else Path(model)
+    if model is None and not path.is_file():
+        raise ModelError(
+            f"{path}: the shipped default weights are missing from this installation; "
+            "reinstall plenodepth or pass --model RUN_DIR/model.safetensors"
+        )
+    return load_model(path, device=device)
+
+
+def check_compatible(card: dict[str, Any], camera: Camera | None, rings: int, where: str) -> None:
+    """Refuse a model trained for other optics or another flower-stack layout."""
+    if card.get("rings") != rings:
+        raise ModelError(f"{where}: model reads rings={card.get('rings')}, not rings={rings}")
+    trained = card.get("camera")
+    if camera is None or not isinstance(trained, dict):
+        return
+    for key in _OPTICS_KEYS:
+        a, b = float(trained[key]), float(getattr(camera, key))
+        if abs(a - b) > _OPTICS_RTOL * abs(b):
+            raise ModelError(
+                f"{where}: model was trained for camera {trained.get('name')!r} ({key} = {a:g}) "
+                f"but the capture's camera {camera.name!r} has {key} = {b:g}; train a model for "
+                "this camera (`plenodepth train`) or pass the matching --model"
+            )
+
+
+@torch.inference_mode()
+def predict_stacks(
+    model: MicrolensDepthNet, stacks: np.ndarray, batch_size: int = 2048, device: str = "cpu"
+) -> np.ndarray:
+    """Centre-lens depth [m] of ``(N, C, S, S)`` uint8 or float [0, 1] stacks, batched."""
+    model.eval()
+    out = np.empty(len(stacks), dtype=np.float32)
+    for s in range(0, len(stacks), batch_size):
+        x = torch.from_numpy(np.ascontiguousarray(stacks[s : s + batch_size])).to(device)
+        x = x.float().div_(255.0) if x.dtype == torch.uint8 else x.float()
+        out[s : s + len(x)] = model.centre_depth(x).float().cpu().numpy()
+    return out
+
+
+def sparse_from_batch(
+    net: MicrolensDepthNet,
+    card: dict[str, Any],
+    batch: StackBatch,
+    texture_threshold: float | None = None,
+    device: str = "cpu",
+    batch_size: int = 2048,
+) -> SparseDepth:
+    """Run the network on a capture's stacks; ``kept`` is the texture filter's verdict."""
+    from ..stacks import DEFAULT_TEXTURE_THRESHOLD
+
+    z = predict_stacks(net, batch.stacks, batch_size=batch_size, device=device)
+    thr = texture_threshold
+    if thr is None:
+        thr = float(card.get("texture_threshold", DEFAULT_TEXTURE_THRESHOLD))
+    texture = np.asarray(batch.texture, dtype=np.float32)
+    return SparseDepth(
+        xy=np.asarray(batch.centres, dtype=np.float64), z_m=z, texture=texture,
+        kept=texture >= thr, lens_index=np.asarray(batch.lens_index), score=texture,
+        method="network", info={"texture_threshold": thr, "model": card.get("name", "")},
+    )  # fmt: skip
+
+
+def predict(
+    capture: Capture,
+    model: str | os.PathLike[str] | tuple[MicrolensDepthNet, dict[str, Any]] | None = None,
+    texture_threshold: float | None = None,
+    device: str = "cpu",
+    batch_size: int = 2048,
+) -> SparseDepth:
+    """Sparse metric depth of every complete flower stack in ``capture``.
+
+    ``kept`` marks the points that pass the texture filter (``texture >= texture_threshold``;
+    the default comes from the model card, else ``plenodepth.stacks.DEFAULT_TEXTURE_THRESHOLD``).
+    """
+    from ..stacks import capture_stacks
+
+    net, card = resolve_model(model, device=device)
+    where = str(capture.path) if capture.path is not None else "capture"
+    check_compatible(card, capture.camera, net.config.rings, where)
+    batch = capture_stacks(capture, rings=net.config.rings, size=net.config.size)
+    return sparse_from_batch(net, card, batch, texture_threshold, device, batch_size)

@@ -1,0 +1,48 @@
+"""Training losses of the Microlens Depth Network, all over valid ground-truth pixels only."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+
+LossName = Literal["masked-mse", "weighted-mask", "huber"]
+
+
+def centre_weights(size: int, sigma_px: float = 4.0, floor: float = 0.1) -> torch.Tensor:
+    """``(1, 1, S, S)`` weights peaking at the centre pixel (the paper's "weighted mask").
+
+    The sparse depth is read at the centre, so errors there matter most; the floor keeps the
+    whole crop supervised so the decoder still learns the micro-image's depth layout.
+    """
+    r = torch.arange(size, dtype=torch.float32) - (size - 1) / 2
+    d2 = r[:, None] ** 2 + r[None, :] ** 2
+    w = floor + (1 - floor) * torch.exp(-d2 / (2 * sigma_px**2))
+    return w[None, None]
+
+
+def masked_loss(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    mask: torch.Tensor,
+    kind: LossName = "masked-mse",
+    huber_delta: float = 0.05,
+) -> torch.Tensor:
+    """Mean loss over pixels with ``mask`` true: ``sum(M w l(p - y)) / sum(M w)``.
+
+    ``masked-mse`` is the paper's equation; ``weighted-mask`` multiplies the mask by
+    :func:`centre_weights`; ``huber`` uses a Huber penalty with ``huber_delta`` (in the units
+    of ``pred``). Pixels outside the mask contribute nothing, not even through NaN targets.
+    """
+    m = mask.to(pred.dtype)
+    if kind == "weighted-mask":
+        m = m * centre_weights(pred.shape[-1]).to(pred.device, pred.dtype)
+    diff = torch.where(mask, pred - target, torch.zeros_like(pred))
+    if kind == "huber":
+        per_px = F.huber_loss(diff, torch.zeros_like(diff), reduction="none", delta=huber_delta)
+    elif kind in ("masked-mse", "weighted-mask"):
+        per_px = diff * diff
+    else:
+        raise ValueError(f"unknown loss {kind!r}")
+    return (per_px * m).sum() / m.sum().clamp_min(1e-12)

@@ -1,0 +1,260 @@
+"""The Microlens Depth Network: one flower stack in, a 23x23 metric depth map out.
+
+Architecture (the paper's "Implementation Details"): an encoder of five 2-D convolution +
+batch-norm + ReLU layers, a bottleneck MLP of three fully connected layers, and a decoder of five
+transposed convolutions mirroring the encoder, the last giving one depth channel at the input
+resolution. The sparse depth of a lens is the prediction at the centre pixel.
+
+Widths are not in the paper. Spatial sizes for S = 23: 23 -> 12 -> 12 -> 6 -> 6 -> 3 (strides
+2, 1, 2, 1, 2) and back. ``"paper"`` is a GPU-sized preset; ``"cpu"`` is the shipped default,
+about 4x cheaper, chosen so inference runs well past 2,000 stacks/s on two CPU cores.
+
+Output parameterisation: the last layer predicts a normalised value ``t`` and the depth is
+``z = exp(log_z_mean + log_z_std * t)`` (``depth_space="log"``, default), or
+``z = 1 / (inv_mean + inv_std * t)`` (``"inverse"``), or ``z = z_mean + z_std * t``
+(``"metres"``, the paper's). Log depth keeps relative errors even over 0.3-2 m and cannot go
+negative; outputs are always metres.
+
+"Parallel encoders" (the paper's ablation): each member crop of the stack goes through its own
+(or one shared) small encoder; the features are concatenated and fused in the bottleneck MLP.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+from typing import Any, Literal
+
+import torch
+from torch import nn
+
+DepthSpace = Literal["log", "inverse", "metres"]
+
+_STRIDES = (2, 1, 2, 1, 2)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Hyper-parameters of a :class:`MicrolensDepthNet` (stored in the model card)."""
+
+    rings: int = 1
+    size: int = 23
+    widths: tuple[int, int, int, int, int] = (32, 32, 64, 64, 96)
+    mlp_hidden: tuple[int, int] = (256, 128)
+    parallel_encoders: Literal["none", "shared", "separate"] = "none"
+    depth_space: DepthSpace = "log"
+    # Normalisation of the target in depth_space (set from the training data).
+    target_mean: float = 0.0
+    target_std: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.rings not in (0, 1, 2):
+            raise ValueError(f"rings must be 0, 1 or 2, got {self.rings}")
+        if self.size != 23:
+            # The stride pattern is laid out for the paper's 23 px crops.
+            raise ValueError(f"only 23 px flower stacks are supported, got {self.size}")
+        object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
+        object.__setattr__(self, "mlp_hidden", tuple(int(w) for w in self.mlp_hidden))
+
+    @property
+    def n_members(self) -> int:
+        return (1, 7, 19)[self.rings]
+
+    @property
+    def in_channels(self) -> int:
+        return 3 * self.n_members
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> ModelConfig:
+        """``"cpu"`` (shipped default), ``"paper"`` (wider, for GPUs) or ``"tiny"`` (tests)."""
+        presets = {
+            "cpu": cls(),
+            "paper": cls(widths=(64, 64, 128, 128, 256), mlp_hidden=(512, 256)),
+            "tiny": cls(widths=(8, 8, 16, 16, 16), mlp_hidden=(32, 16)),
+        }
+        if name not in presets:
+            raise ValueError(f"unknown model preset {name!r}; choose {', '.join(presets)}")
+        return replace(presets[name], **overrides)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["widths"] = list(self.widths)
+        d["mlp_hidden"] = list(self.mlp_hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+        d = dict(d)
+        d["widths"] = tuple(d["widths"])
+        d["mlp_hidden"] = tuple(d["mlp_hidden"])
+        return cls(**d)
+
+
+def _conv(cin: int, cout: int, stride: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
+    )
+
+
+def _deconv(cin: int, cout: int, stride: int, output_padding: int, last: bool) -> nn.Module:
+    layer = nn.ConvTranspose2d(
+        cin, cout, 3, stride=stride, padding=1, output_padding=output_padding, bias=last
+    )
+    if last:
+        return layer
+    return nn.Sequential(layer, nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+def _encoder(cin: int, widths: tuple[int, ...]) -> nn.Sequential:
+    layers, c = [], cin
+    for w, s in zip(widths, _STRIDES, strict=True):
+        layers.append(_conv(c, w, s))
+        c = w
+    return nn.Sequential(*layers)
+
+
+def _spatial_sizes(size: int) -> list[int]:
+    sizes = [size]
+    for s in _STRIDES:
+        sizes.append((sizes[-1] - 1) // s + 1)
+    return sizes
+
+
+class MicrolensDepthNet(nn.Module):
+    """Encoder - MLP bottleneck - decoder over ``(N, 3 * members, 23, 23)`` flower stacks."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        w = config.widths
+        sizes = _spatial_sizes(config.size)  # [23, 12, 12, 6, 6, 3]
+        self.bottom = sizes[-1]
+        members = config.n_members
+        if config.parallel_encoders == "none":
+            self.encoder = _encoder(config.in_channels, w)
+            enc_channels = w[-1]
+        else:
+            # Narrower per-member encoders so the ablation has a comparable budget.
+            pw = tuple(max(4, x // 2) for x in w)
+            n_enc = 1 if config.parallel_encoders == "shared" else members
+            self.encoders = nn.ModuleList(_encoder(3, pw) for _ in range(n_enc))
+            enc_channels = pw[-1] * members
+        flat = enc_channels * self.bottom**2
+        h1, h2 = config.mlp_hidden
+        self.enc_channels = enc_channels
+        self.mlp = nn.Sequential(
+            nn.Linear(flat, h1),
+            nn.ReLU(inplace=True),
+            nn.Linear(h1, h2),
+            nn.ReLU(inplace=True),
+            nn.Linear(h2, w[-1] * self.bottom**2),
+            nn.ReLU(inplace=True),
+        )
+        dec_in = list(reversed(w))  # e.g. 96, 64, 64, 32, 32
+        dec_out = dec_in[1:] + [1]
+        layers = []
+        for i, s in enumerate(reversed(_STRIDES)):
+            src, dst = sizes[len(_STRIDES) - i], sizes[len(_STRIDES) - i - 1]
+            pad = dst - ((src - 1) * s - 2 + 3)
+            layers.append(_deconv(dec_in[i], dec_out[i], s, pad, last=i == len(_STRIDES) - 1))
+        self.decoder = nn.Sequential(*layers)
+
+    def _encode(self, x: torch.Tensor) -> torch.Tensor:
+        if self.config.parallel_encoders == "none":
+            return self.encoder(x)
+        crops = x.unflatten(1, (self.config.n_members, 3))
+        feats = [
+            self.encoders[0 if len(self.encoders) == 1 else k](crops[:, k])
+            for k in range(self.config.n_members)
+        ]
+        return torch.cat(feats, dim=1)
+
+    def forward_normalised(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalised prediction ``t`` of shape ``(N, 1, S, S)`` (what the loss sees)."""
+        f = self._encode(x).flatten(1)
+        f = self.mlp(f).view(-1, self.config.widths[-1], self.bottom, self.bottom)
+        return self.decoder(f)
+
+    def to_depth(self, t: torch.Tensor) -> torch.Tensor:
+        """Map a normalised prediction to metres."""
+        c = self.config
+        u = c.target_mean + c.target_std * t
+        if c.depth_space == "log":
+            return torch.exp(u)
+        if c.depth_space == "inverse":
+            return 1.0 / u.clamp_min(1e-3)  # 1e-3 /m = 1 km: beyond any plenoptic range
+        return u
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Depth map in metres, ``(N, 1, S, S)``."""
+        return self.to_depth(self.forward_normalised(x))
+
+    def centre_depth(self, x: torch.Tensor) -> torch.Tensor:
+        """Sparse depth of each stack's centre lens, ``(N,)`` metres."""
+        c = self.config.size // 2
+        return self.forward(x)[:, 0, c, c]
+
+
+def to_target_space(z: torch.Tensor, space: DepthSpace) -> torch.Tensor:
+    """Depth in metres -> the model's internal space (before normalisation)."""
+    if space == "log":
+        return torch.log(z.clamp_min(1e-6))
+    if space == "inverse":
+        return 1.0 / z.clamp_min(1e-6)
+    return z
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def flops_per_stack(model: MicrolensDepthNet) -> int:
+    """Multiply-accumulates x 2 for one stack, counted from the layer shapes."""
+    total = 0
+    size = model.config.size
+    x = torch.zeros(1, model.config.in_channels, size, size)
+    hooks = []
+
+    def conv_hook(mod: nn.Module, inp: tuple[torch.Tensor, ...], out: torch.Tensor) -> None:
+        nonlocal total
+        if isinstance(mod, nn.Conv2d):
+            k = mod.kernel_size[0] * mod.kernel_size[1] * mod.in_channels // mod.groups
+            total += 2 * k * out.numel()
+        elif isinstance(mod, nn.ConvTranspose2d):
+            k = mod.kernel_size[0] * mod.kernel_size[1] * mod.out_channels
+            total += 2 * k * inp[0].numel()
+        elif isinstance(mod, nn.Linear):
+            total += 2 * mod.in_features * mod.out_features
+
+    for m in model.modules():
+        if isinstance(m, nn.Conv2d | nn.ConvTranspose2d | nn.Linear):
+            hooks.append(m.register_forward_hook(conv_hook))
+    was_training = model.training
+    model.eval()
+    with torch.inference_mode():
+        model(x)
+    model.train(was_training)
+    for h in hooks:
+        h.remove()
+    return int(total)
+
+
+def describe(model: MicrolensDepthNet) -> dict[str, Any]:
+    """Parameters and FLOPs per stack, for the model card and the README."""
+    return {
+        "parameters": count_parameters(model),
+        "flops_per_stack": flops_per_stack(model),
+        "mflops_per_stack": round(flops_per_stack(model) / 1e6, 2),
+        "config": model.config.to_dict(),
+    }
+
+
+def init_output_bias(model: MicrolensDepthNet) -> None:
+    """Start near the mean training depth: a small last layer and a zero bias."""
+    last = model.decoder[-1]
+    assert isinstance(last, nn.ConvTranspose2d)
+    with torch.no_grad():
+        last.weight.mul_(0.1)
+        if last.bias is not None:
+            last.bias.zero_()

@@ -1,0 +1,360 @@
+"""Training of the Microlens Depth Network: seeded, resumable, single process or DDP.
+
+Reproducibility: the batch order of epoch ``e`` and its augmentation noise come from generators
+seeded with ``(seed, e)``, and a checkpoint is written after every epoch, so ``--resume``
+continues exactly where an interrupted run stopped (same weights as an uninterrupted run).
+
+Multi-GPU: launch with ``torchrun --nproc_per_node=K -m plenodepth train ...``; every rank takes
+its share of each epoch's permutation, gradients are averaged by DistributedDataParallel and
+rank 0 writes logs and checkpoints.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..errors import PlenodepthError
+from .checkpoint import load_checkpoint, save_checkpoint, save_model
+from .losses import LossName, masked_loss
+from .model import MicrolensDepthNet, ModelConfig, init_output_bias, to_target_space
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Trainer options (the paper: Adam, lr 1e-3, batch 128, 125 epochs)."""
+
+    epochs: int = 125
+    batch_size: int = 128
+    lr: float = 1e-3
+    seed: int = 0
+    loss: LossName = "masked-mse"
+    # Space the loss is computed in: "metres" is the paper's; "model" uses the network's
+    # normalised output space (log depth by default), which weighs near and far alike.
+    loss_space: str = "model"
+    augment: bool = True
+    device: str = "auto"
+    max_batches_per_epoch: int | None = None
+    model: ModelConfig = field(default_factory=ModelConfig)
+
+
+def pick_device(name: str = "auto") -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise PlenodepthError(f"--device {name}: no CUDA device is available here; use cpu")
+    return torch.device(name)
+
+
+def _dist_info() -> tuple[int, int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    return world, rank, local
+
+
+def target_stats(centre_depth: np.ndarray, space: str) -> tuple[float, float]:
+    """Mean and std of the training depths in the model's depth space (for normalisation)."""
+    z = torch.as_tensor(np.asarray(centre_depth, dtype=np.float64))
+    z = z[torch.isfinite(z) & (z > 0)]
+    if len(z) < 2:
+        raise PlenodepthError("training set has fewer than 2 valid ground-truth depths")
+    u = to_target_space(z, space)  # type: ignore[arg-type]
+    return float(u.mean()), float(u.std().clamp_min(1e-6))
+
+
+def _batch(
+    arrays: dict[str, np.ndarray], idx: np.ndarray, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    idx = np.sort(idx)  # sorted fancy indexing reads memmaps sequentially
+    stacks = arrays["stacks"][idx]
+    if stacks.dtype == np.uint8:
+        # numpy's single-threaded conversion beats torch's threaded one at this size.
+        stacks = stacks.astype(np.float32) * np.float32(1.0 / 255.0)
+    x = torch.from_numpy(np.ascontiguousarray(stacks, dtype=np.float32)).to(device)
+    y = torch.from_numpy(np.ascontiguousarray(arrays["target"][idx])).to(device).float()
+    m = torch.from_numpy(np.ascontiguousarray(arrays["mask"][idx])).to(device).bool()
+    m &= torch.isfinite(y) & (y > 0)
+    y = torch.where(m, y, torch.ones_like(y))
+    return x, y, m
+
+
+def _augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """Photometric jitter that keeps geometry (and so the neighbour order) intact."""
+    n = x.shape[0]
+    gain = 1 + 0.25 * (torch.rand(n, 1, 1, 1, generator=gen) * 2 - 1)
+    colour = 1 + 0.08 * (torch.rand(n, 3, 1, 1, generator=gen) * 2 - 1)
+    colour = colour.repeat(1, x.shape[1] // 3, 1, 1)
+    noise = 0.01 * torch.rand(n, 1, 1, 1, generator=gen) * torch.randn(x.shape, generator=gen)
+    return (x * (gain * colour).to(x.device) + noise.to(x.device)).clamp_(0, 1)
+
+
+def _loss(
+    model: torch.nn.Module,
+    net: MicrolensDepthNet,
+    x: torch.Tensor,
+    y: torch.Tensor,
+    m: torch.Tensor,
+    cfg: TrainConfig,
+) -> torch.Tensor:
+    t = model(x)  # normalised output, through DDP when distributed
+    if cfg.loss_space == "metres":
+        return masked_loss(net.to_depth(t), y, m, cfg.loss)
+    c = net.config
+    y_t = (to_target_space(y, c.depth_space) - c.target_mean) / c.target_std
+    return masked_loss(t, y_t, m, cfg.loss)
+
+
+class _NormalisedForward(torch.nn.Module):
+    """Wraps the net so DDP's forward returns the normalised output the loss needs."""
+
+    def __init__(self, net: MicrolensDepthNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net.forward_normalised(x)
+
+
+@torch.inference_mode()
+def evaluate_arrays(
+    model: MicrolensDepthNet,
+    arrays: dict[str, np.ndarray],
+    device: torch.device,
+    batch_size: int = 1024,
+) -> dict[str, float]:
+    """Centre-pixel metrics on a split: MARE, RMSE [cm], delta1, and the counts."""
+    model.eval()
+    n = len(arrays["stacks"])
+    preds = []
+    for s in range(0, n, batch_size):
+        idx = np.arange(s, min(n, s + batch_size))
+        x, _, _ = _batch(arrays, idx, device)
+        preds.append(model.centre_depth(x).float().cpu().numpy())
+    pred = np.concatenate(preds) if preds else np.zeros(0, np.float32)
+    gt = np.asarray(arrays["centre_depth"], dtype=np.float64)
+    ok = np.isfinite(gt) & (gt > 0)
+    p, g = pred[ok].astype(np.float64), gt[ok]
+    if len(g) == 0:
+        return {"n": 0, "mare": math.nan, "rmse_cm": math.nan, "delta1": math.nan}
+    ratio = np.maximum(p / g, g / p)
+    return {
+        "n": int(len(g)),
+        "mare": float(np.mean(np.abs(p - g) / g)),
+        "rmse_cm": float(np.sqrt(np.mean((p - g) ** 2)) * 100),
+        "delta1": float(np.mean(ratio < 1.25)),
+    }
+
+
+def train(
+    dataset: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    config: TrainConfig,
+    resume: bool = False,
+    command: str = "",
+    progress: bool = True,
+    load_arrays: Callable[[str, str], dict[str, np.ndarray]] | None = None,
+) -> dict[str, Any]:
+    """Train on a flower-stack dataset (``plenodepth stacks build``) and export the best model.
+
+    Writes into ``out_dir``: ``checkpoints/last.safetensors`` (+ .json), ``metrics.csv``,
+    ``model.safetensors`` + ``model.json`` (the best epoch by validation MARE). Returns the
+    model card.
+    """
+    from ..stacks.dataset import load_split_arrays, read_dataset_info
+
+    loader = load_arrays or load_split_arrays
+    out = Path(out_dir)
+    world, rank, local = _dist_info()
+    distributed = world > 1
+    device = pick_device(config.device)
+    if distributed:
+        import torch.distributed as dist
+
+        backend = "nccl" if device.type == "cuda" else "gloo"
+        dist.init_process_group(backend)
+        if device.type == "cuda":
+            device = torch.device("cuda", local)
+            torch.cuda.set_device(device)
+    ckpt_path = out / "checkpoints" / "last.safetensors"
+    if rank == 0:
+        if out.exists() and any(out.iterdir()) and not resume:
+            raise PlenodepthError(f"{out} is not empty; pass --resume to continue the run in it")
+        if resume and not ckpt_path.is_file():
+            raise PlenodepthError(f"{ckpt_path}: no checkpoint to resume from")
+        (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+
+    info = read_dataset_info(dataset)
+    train_arr = loader(str(dataset), "train")
+    test_arr = loader(str(dataset), "test")
+    if info.get("rings") != config.model.rings:
+        raise PlenodepthError(
+            f"{dataset}: dataset has rings={info.get('rings')} but the model expects "
+            f"rings={config.model.rings}; rebuild with --rings {config.model.rings}"
+        )
+    mean, std = target_stats(train_arr["centre_depth"], config.model.depth_space)
+    cfg = replace(config, model=replace(config.model, target_mean=mean, target_std=std))
+
+    torch.manual_seed(cfg.seed)
+    net = MicrolensDepthNet(cfg.model)
+    init_output_bias(net)
+    net.to(device)
+    model: torch.nn.Module = _NormalisedForward(net)
+    if distributed:
+        from torch.nn.parallel import DistributedDataParallel
+
+        model = _NormalisedForward(torch.nn.SyncBatchNorm.convert_sync_batchnorm(net))
+        net = model.net  # type: ignore[assignment]
+        model = DistributedDataParallel(
+            model.to(device), device_ids=[local] if device.type == "cuda" else None
+        )
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+
+    history: list[dict[str, Any]] = []
+    start_epoch, best = 0, {"mare": math.inf, "epoch": -1}
+    if resume:
+        state = load_checkpoint(ckpt_path, net, opt)
+        start_epoch, best, history = state["epoch"] + 1, state["best"], state["history"]
+
+    n_train = len(train_arr["stacks"])
+    per_rank = cfg.batch_size
+    n_batches = n_train // (per_rank * world) or 1
+    if cfg.max_batches_per_epoch:
+        n_batches = min(n_batches, cfg.max_batches_per_epoch)
+    for epoch in range(start_epoch, cfg.epochs):
+        net.train()
+        rng = np.random.default_rng([cfg.seed, epoch])
+        perm = rng.permutation(n_train)
+        gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        t0, seen, running = time.perf_counter(), 0, 0.0
+        bar = tqdm(
+            range(n_batches), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch",
+            disable=not progress or rank != 0, leave=False, file=sys.stderr,
+        )  # fmt: skip
+        for b in bar:
+            lo = (b * world + rank) * per_rank
+            idx = perm[lo : lo + per_rank]
+            if len(idx) == 0:
+                idx = perm[:per_rank]
+            x, y, m = _batch(train_arr, idx, device)
+            if cfg.augment:
+                x = _augment(x, gen)
+            loss = _loss(model, net, x, y, m, cfg)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            seen += len(idx) * world
+            running += loss.item()
+            bar.set_postfix(loss=f"{running / (b + 1):.4f}",
+                            stacks_s=f"{seen / (time.perf_counter() - t0):.0f}")  # fmt: skip
+        train_time = time.perf_counter() - t0
+        if rank != 0:
+            continue
+        val = evaluate_arrays(net, test_arr, device)
+        row = {
+            "epoch": epoch + 1, "train_loss": running / n_batches, "val_mare": val["mare"],
+            "val_rmse_cm": val["rmse_cm"], "val_delta1": val["delta1"],
+            "stacks_per_s": seen / train_time, "epoch_s": train_time,
+        }  # fmt: skip
+        history.append(row)
+        if val["mare"] < best["mare"]:
+            best = {"mare": val["mare"], "epoch": epoch + 1, **val}
+            save_model(net, out / "model.safetensors", _card(cfg, info, dataset, command, best))
+        _write_metrics(out, history)
+        save_checkpoint(ckpt_path, net, opt, {"epoch": epoch, "best": best, "history": history,
+                                               "config": _config_dict(cfg)})  # fmt: skip
+        if progress:
+            print(
+                f"epoch {epoch + 1}/{cfg.epochs}: loss {row['train_loss']:.4f}  "
+                f"val MARE {100 * val['mare']:.2f} %  RMSE {val['rmse_cm']:.2f} cm  "
+                f"delta1 {100 * val['delta1']:.1f} %  ({row['stacks_per_s']:.0f} stacks/s)",
+                file=sys.stderr,
+            )
+    if distributed:
+        import torch.distributed as dist
+
+        dist.destroy_process_group()
+    if rank != 0:
+        return {}
+    card = json.loads((out / "model.json").read_text()) if (out / "model.json").exists() else {}
+    return card
+
+
+def _config_dict(cfg: TrainConfig) -> dict[str, Any]:
+    d = asdict(cfg)
+    d["model"] = cfg.model.to_dict()
+    return d
+
+
+def training_camera(info: dict[str, Any]) -> dict[str, Any] | None:
+    """Optics of the training captures (from the first capture's calibration, else the preset)."""
+    from ..calibration import load_calibration
+    from ..errors import CalibrationError
+    from ..optics import Camera
+
+    for cap in info.get("captures", []):
+        try:
+            cam = load_calibration(Path(cap["path"]) / "calibration.json").camera
+        except (CalibrationError, KeyError):
+            continue
+        if cam is not None:
+            return cam.to_dict()
+    name = info.get("camera")
+    if isinstance(name, str) and name in Camera.preset_names():
+        return Camera.preset(name).to_dict()
+    return None
+
+
+def _card(
+    cfg: TrainConfig, info: dict[str, Any], dataset: Any, command: str, best: dict[str, Any]
+) -> dict[str, Any]:
+    return {
+        "camera": training_camera(info),
+        "rings": cfg.model.rings,
+        "size": cfg.model.size,
+        "normalisation": {
+            "input": "uint8 RGB / 255, white-image devignetted as in plenodepth.stacks",
+            "depth_space": cfg.model.depth_space,
+            "target_mean": cfg.model.target_mean,
+            "target_std": cfg.model.target_std,
+        },
+        "training": {
+            "dataset": str(dataset),
+            "dataset_info": {k: info[k] for k in info if k not in ("captures",)},
+            "command": command,
+            "config": _config_dict(cfg),
+            "device": str(pick_device(cfg.device)),
+            "torch": torch.__version__,
+        },
+        "test_metrics": best,
+    }
+
+
+def _write_metrics(out: Path, history: list[dict[str, Any]]) -> None:
+    tmp = out / ".metrics.csv.tmp"
+    with tmp.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(history[0]))
+        writer.writeheader()
+        writer.writerows(history)
+    os.replace(tmp, out / "metrics.csv")
+    try:  # TensorBoard is optional: log when it is installed
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return
+    with SummaryWriter(str(out / "tensorboard"), purge_step=history[-1]["epoch"]) as tb:
+        for k, v in history[-1].items():
+            if k != "epoch":
+                tb.add_scalar(k, v, history[-1]["epoch"])
+

@@ -1,0 +1,67 @@
+"""Sparse metric depth at microlens centres: the common result of every sparse method."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+@dataclass(frozen=True, eq=False)
+class SparseDepth:
+    """One depth per microlens, located at its micro-image centre in the natural frame.
+
+    ``xy`` (N, 2) pixels, ``z_m`` (N,) metres (NaN where the method gave none), ``texture`` (N,)
+    the stack's texture score, ``kept`` (N,) bool after the texture / confidence filter,
+    ``lens_index`` (N,) index into the capture's grid, ``score`` (N,) a method-specific
+    confidence (higher is better), ``method`` a short name.
+    """
+
+    xy: NDArray[np.float64]
+    z_m: NDArray[np.float32]
+    texture: NDArray[np.float32]
+    kept: NDArray[np.bool_]
+    lens_index: NDArray[np.intp]
+    score: NDArray[np.float32] | None = None
+    method: str = ""
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        n = len(self.z_m)
+        for name in ("xy", "texture", "kept", "lens_index"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"SparseDepth.{name} has {len(getattr(self, name))} rows, not {n}")
+
+    def __len__(self) -> int:
+        return len(self.z_m)
+
+    @property
+    def n_kept(self) -> int:
+        return int(np.count_nonzero(self.kept))
+
+    def selected(self) -> SparseDepth:
+        """Only the kept points."""
+        k = self.kept & np.isfinite(self.z_m)
+        return SparseDepth(
+            xy=self.xy[k], z_m=self.z_m[k], texture=self.texture[k], kept=self.kept[k],
+            lens_index=self.lens_index[k], score=None if self.score is None else self.score[k],
+            method=self.method, info=dict(self.info),
+        )  # fmt: skip
+
+    def to_csv(self) -> str:
+        """``x,y,z_m,texture,kept`` rows (the ``sparse.csv`` of ``plenodepth predict``)."""
+        lines = ["x,y,z_m,texture,kept"]
+        lines += [
+            f"{x:.3f},{y:.3f},{z:.6f},{t:.6g},{int(k)}"
+            for (x, y), z, t, k in zip(self.xy, self.z_m, self.texture, self.kept, strict=True)
+        ]
+        return "\n".join(lines) + "\n"
+
+    def gt_at(self, depth_gt: NDArray[np.float32]) -> NDArray[np.float32]:
+        """Ground truth at the points (nearest pixel of the natural-frame depth map)."""
+        h, w = depth_gt.shape
+        xi = np.clip(np.rint(self.xy[:, 0]).astype(np.intp), 0, w - 1)
+        yi = np.clip(np.rint(self.xy[:, 1]).astype(np.intp), 0, h - 1)
+        return depth_gt[yi, xi]

@@ -1,0 +1,150 @@
+"""Microlens Depth Network: shapes, losses, training, resume, safetensors, inference checks."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from plenodepth.calibration import Calibration
+from plenodepth.capture import Capture
+from plenodepth.errors import ModelError, PlenodepthError
+from plenodepth.optics import Camera
+from plenodepth.sparse.checkpoint import load_model, save_model
+from plenodepth.sparse.inference import check_compatible, predict_stacks
+from plenodepth.sparse.losses import centre_weights, masked_loss
+from plenodepth.sparse.model import MicrolensDepthNet, ModelConfig, count_parameters, describe
+from plenodepth.sparse.train import TrainConfig, train
+from plenodepth.stacks import BuildConfig, build_dataset
+from plenodepth.stacks.demosaic import synthetic_plenoptic
+
+CAMERA = Camera.preset("r5-like")
+
+
+@pytest.mark.parametrize("rings,channels", [(0, 3), (1, 21), (2, 57)])
+@pytest.mark.parametrize("parallel", ["none", "shared", "separate"])
+def test_shapes_of_every_variant(rings: int, channels: int, parallel: str) -> None:
+    cfg = ModelConfig.preset("tiny", rings=rings, parallel_encoders=parallel)
+    net = MicrolensDepthNet(cfg).eval()
+    assert cfg.in_channels == channels
+    x = torch.rand(3, channels, 23, 23)
+    assert net(x).shape == (3, 1, 23, 23)
+    assert net.centre_depth(x).shape == (3,)
+    assert (net(x) > 0).all()  # log-depth output is always a positive distance
+
+
+def test_parameter_counts_and_flops() -> None:
+    cpu = MicrolensDepthNet(ModelConfig.preset("cpu"))
+    paper = MicrolensDepthNet(ModelConfig.preset("paper"))
+    # Count by hand for the first conv of the cpu preset: 21 * 32 * 3 * 3 weights + BN (2 * 32).
+    first = cpu.encoder[0]
+    assert sum(p.numel() for p in first.parameters()) == 21 * 32 * 9 + 2 * 32
+    assert count_parameters(cpu) < count_parameters(paper)
+    d = describe(cpu)
+    assert d["parameters"] == count_parameters(cpu)
+    # Shipped weights must stay small: float32 bytes well under 20 MB.
+    assert 4 * d["parameters"] < 20e6
+    # Encoder conv 1 alone: 2 * (21 * 9) MACs per output * 32 channels * 12 * 12 outputs.
+    assert d["flops_per_stack"] > 2 * 21 * 9 * 32 * 144
+    separate = MicrolensDepthNet(ModelConfig.preset("tiny", parallel_encoders="separate"))
+    shared = MicrolensDepthNet(ModelConfig.preset("tiny", parallel_encoders="shared"))
+    assert count_parameters(separate) > count_parameters(shared)
+
+
+def test_masked_loss_ignores_masked_pixels() -> None:
+    pred = torch.zeros(2, 1, 23, 23)
+    target = torch.ones(2, 1, 23, 23)
+    mask = torch.zeros(2, 1, 23, 23, dtype=torch.bool)
+    mask[:, :, 11, 11] = True
+    target_garbage = target.clone()
+    target_garbage[~mask] = float("nan")  # must not leak through
+    for kind in ("masked-mse", "weighted-mask", "huber"):
+        a = masked_loss(pred, target, mask, kind)
+        b = masked_loss(pred, target_garbage, mask, kind)
+        assert torch.isfinite(b) and torch.equal(a, b)
+    assert masked_loss(pred, target, mask).item() == pytest.approx(1.0)
+    w = centre_weights(23)
+    assert w[0, 0, 11, 11] == 1.0 and w[0, 0, 0, 0] < 0.2
+
+
+def _captures(root: Path, n: int, size: tuple[int, int] = (160, 144)) -> Path:
+    calib = Calibration.for_camera(CAMERA, size)
+    w, h = size
+    for i in range(n):
+        raw, white, truth = synthetic_plenoptic(calib.grid, CAMERA.micro_image_radius_px, seed=i)
+        ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+        depth = (0.5 + 0.2 * i + 2e-3 * xs + 1e-3 * ys).astype(np.float32)
+        Capture(raw=raw, calibration=calib, white=white, raw_rgb=truth, depth_gt=depth).write(
+            root / f"cap{i}"
+        )
+    return root
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    caps = _captures(tmp_path_factory.mktemp("caps"), 3)
+    out = tmp_path_factory.mktemp("ds") / "ds"
+    build_dataset(caps, out, BuildConfig(rings=1, test_fraction=0.34), progress=False)
+    return out
+
+
+def _cfg(**kw) -> TrainConfig:
+    base = TrainConfig(epochs=2, batch_size=16, lr=1e-3, seed=7, augment=True,
+                       device="cpu", model=ModelConfig.preset("tiny"))  # fmt: skip
+    return replace(base, **kw)
+
+
+def test_tiny_model_overfits(tiny_dataset: Path, tmp_path: Path) -> None:
+    cfg = _cfg(epochs=60, batch_size=64, augment=False, lr=3e-3)
+    card = train(tiny_dataset, tmp_path / "run", cfg, progress=False)
+    import csv
+
+    rows = list(csv.DictReader((tmp_path / "run" / "metrics.csv").open()))
+    first, last = float(rows[0]["train_loss"]), float(rows[-1]["train_loss"])
+    assert last < first / 10, (first, last)
+    assert card["rings"] == 1 and card["camera"]["name"] == "r5-like"
+    assert (tmp_path / "run" / "model.safetensors").is_file()
+
+
+def test_resume_equals_uninterrupted(tiny_dataset: Path, tmp_path: Path) -> None:
+    train(tiny_dataset, tmp_path / "full", _cfg(epochs=3), progress=False)
+    train(tiny_dataset, tmp_path / "part", _cfg(epochs=2), progress=False)
+    train(tiny_dataset, tmp_path / "part", _cfg(epochs=3), resume=True, progress=False)
+    from safetensors.torch import load_file
+
+    a = load_file(str(tmp_path / "full" / "checkpoints" / "last.safetensors"))
+    b = load_file(str(tmp_path / "part" / "checkpoints" / "last.safetensors"))
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    with pytest.raises(PlenodepthError, match="not empty"):
+        train(tiny_dataset, tmp_path / "full", _cfg(epochs=3), progress=False)
+
+
+def test_safetensors_round_trip_and_checks(tmp_path: Path) -> None:
+    net = MicrolensDepthNet(ModelConfig.preset("tiny", target_mean=0.1, target_std=0.5)).eval()
+    card = {"camera": CAMERA.to_dict(), "rings": 1, "name": "t"}
+    save_model(net, tmp_path / "m.safetensors", card)
+    back, back_card = load_model(tmp_path / "m.safetensors")
+    x = torch.rand(5, 21, 23, 23)
+    with torch.inference_mode():
+        assert torch.equal(net(x), back(x))
+    assert back.config == net.config
+    stacks = (np.random.default_rng(0).random((7, 21, 23, 23)) * 255).astype(np.uint8)
+    np.testing.assert_allclose(
+        predict_stacks(back, stacks, batch_size=3),
+        back.centre_depth(torch.from_numpy(stacks).float() / 255).detach().numpy(),
+        rtol=1e-6,
+    )
+    check_compatible(back_card, CAMERA.with_sensor(256, 256), 1, "cap")
+    other = Camera.preset("r12-a")
+    with pytest.raises(ModelError, match="trained for camera 'r5-like'"):
+        check_compatible(back_card, other, 1, "cap")
+    with pytest.raises(ModelError, match="rings=1, not rings=2"):
+        check_compatible(back_card, CAMERA, 2, "cap")
+    (tmp_path / "m.json").unlink()
+    with pytest.raises(ModelError, match="model card missing"):
+        load_model(tmp_path / "m.safetensors")
