@@ -60,8 +60,17 @@ class SparseDepth:
         return "\n".join(lines) + "\n"
 
     def gt_at(self, depth_gt: NDArray[np.float32]) -> NDArray[np.float32]:
-        """Ground truth at the points (nearest pixel of the natural-frame depth map)."""
-        h, w = depth_gt.shape
-        xi = np.clip(np.rint(self.xy[:, 0]).astype(np.intp), 0, w - 1)
-        yi = np.clip(np.rint(self.xy[:, 1]).astype(np.intp), 0, h - 1)
-        return depth_gt[yi, xi]
+        """Ground truth at the points (see :func:`depth_at`)."""
+        return depth_at(depth_gt, self.xy)
+
+
+def depth_at(depth_map: NDArray[np.float32], xy: NDArray[np.floating]) -> NDArray[np.float32]:
+    """A natural-frame depth map read at ``(N, 2)`` positions (nearest pixel).
+
+    Nearest, not bilinear: bilinear reads would invent depths between the two sides of an
+    occlusion edge.
+    """
+    h, w = depth_map.shape
+    xi = np.clip(np.rint(xy[:, 0]).astype(np.intp), 0, w - 1)
+    yi = np.clip(np.rint(xy[:, 1]).astype(np.intp), 0, h - 1)
+    return depth_map[yi, xi]

@@ -1,0 +1,111 @@
+"""``plenodepth predict``: dense metric depth from one capture."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "dense metric depth from one plenoptic capture (folder or raw image)"
+DESCRIPTION = """\
+Run the single-shot pipeline on one capture: flower stacks -> sparse metric depth (network or
+geometric) -> texture filter -> natural image -> relative prior -> robust alignment in inverse
+depth -> dense metric depth.
+
+Writes into OUT_DIR: sparse.csv (x, y, z_m, texture, kept), depth.npy (float32 metres),
+depth.png (16-bit millimetres), depth_preview.png (colour map with a scale bar),
+sparse_preview.png, natural.png, points.ply (coloured point cloud, metres, camera frame) and
+report.json (timings, counts, alignment, and the paper's metrics when the capture has ground
+truth). Nothing is written if the run fails; an existing OUT_DIR needs --force.
+
+examples:
+  plenodepth predict data/scene_0000 --out results/scene_0000
+  plenodepth predict raw.png --calibration calibration.json --white white.png --out results/x
+  plenodepth predict data/scene_0000 --out r --sparse geometric --prior guided --align ransac
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("capture", help="capture folder, or a raw image with --calibration")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--calibration", help="calibration.json for a bare raw image")
+    parser.add_argument("--white", help="white image for a bare raw image (devignetting)")
+    parser.add_argument("--bit-depth", type=int, default=None, help="bit depth of a bare raw")
+    parser.add_argument("--sparse", default="network", choices=("network", "geometric"),
+                        help="sparse depth method (geometric needs no weights)")  # fmt: skip
+    parser.add_argument("--model", help="network weights (.safetensors); default: shipped")
+    parser.add_argument("--texture-threshold", type=float, default=None,
+                        help="texture filter threshold (default: from the model card)")  # fmt: skip
+    parser.add_argument("--prior", default="auto", choices=("auto", "depth-anything", "guided"),
+                        help="relative depth prior; auto falls back to guided offline")  # fmt: skip
+    parser.add_argument("--prior-model", help="Hugging Face id or local folder of Depth Anything")
+    parser.add_argument("--prior-input-size", type=int, default=518,
+                        help="Depth Anything input size (the paper used 1024)")  # fmt: skip
+    parser.add_argument("--align", default="theil-sen",
+                        choices=("theil-sen", "ransac", "huber", "sgd-huber", "lstsq", "local"))
+    parser.add_argument("--device", default="auto", help="auto, cpu, cuda ...")
+    parser.add_argument("--force", action="store_true", help="overwrite an existing OUT_DIR")
+
+
+def load_input(args: argparse.Namespace):  # noqa: ANN201 - Capture
+    """A capture folder, or a bare raw image plus its calibration."""
+    from ..calibration import load_calibration
+    from ..capture import Capture, load_capture
+    from ..errors import CaptureError
+    from ..io import read_image
+
+    path = Path(args.capture)
+    if path.is_dir():
+        return load_capture(path)
+    if not path.exists():
+        raise CaptureError(f"{path}: not found")
+    if not args.calibration:
+        raise CaptureError(f"{path}: a bare raw image needs --calibration calibration.json")
+    raw = read_image(path)
+    white = read_image(args.white) if args.white else None
+    bits = args.bit_depth or (8 if raw.dtype.itemsize == 1 else 12)
+    return Capture(
+        raw=raw, calibration=load_calibration(args.calibration), white=white, bit_depth=bits,
+        bayer_pattern="RGGB" if raw.ndim == 2 else None, path=path.parent,
+    )  # fmt: skip
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..io import staged_output_dir
+    from ..pipeline import PipelineConfig, run_pipeline, write_outputs
+
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        # Fail before the (long) run, not after it.
+        with staged_output_dir(out, force=False):
+            pass
+    capture = load_input(args)
+    config = PipelineConfig(
+        sparse=args.sparse, model=args.model, texture_threshold=args.texture_threshold,
+        prior=args.prior, prior_model=args.prior_model, prior_input_size=args.prior_input_size,
+        align=args.align, device=args.device,
+    )  # fmt: skip
+    result = run_pipeline(capture, config)
+    for note in result.notes:
+        print(f"note: {note}")
+    write_outputs(result, capture, out, force=args.force)
+    print(format_summary(result))
+    print(f"wrote {out}/ (depth.npy, depth.png, depth_preview.png, points.ply, report.json)")
+    return 0
+
+
+def format_summary(result) -> str:  # noqa: ANN001 - PipelineResult
+    """A short text table: counts, accuracy (when ground truth exists) and stage times."""
+    s = result.sparse
+    lines = [
+        f"sparse ({s.method}): {len(s)} lenses, {s.n_kept} kept by the texture filter; "
+        f"prior: {result.prior_name}; alignment: {result.alignment.get('method')}"
+    ]
+    if result.metrics:
+        lines.append(f"{'':16s} {'MARE %':>8s} {'RMSE cm':>8s} {'delta1 %':>9s} {'points':>9s}")
+        for key, label in (("sparse_kept", "sparse (kept)"), ("dense", "dense")):
+            m = result.metrics[key]
+            lines.append(f"{label:16s} {100 * m['mare']:8.2f} {m['rmse_cm']:8.2f} "
+                         f"{100 * m['delta1']:9.1f} {m['n']:9d}")  # fmt: skip
+    times = ", ".join(f"{k} {v:.2f}s" for k, v in result.timings.items())
+    lines.append(f"times: {times}")
+    return "\n".join(lines)

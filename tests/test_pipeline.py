@@ -1,0 +1,162 @@
+"""Single-shot pipeline: natural image, alignment stage, outputs, and `plenodepth predict`."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from plenodepth.capture import Capture, load_capture
+from plenodepth.cli import main
+from plenodepth.dense.natural import fill_virtual_depth, psnr, render_natural
+from plenodepth.optics import Camera
+from plenodepth.outputs import depth_to_png16, ply_bytes, point_cloud, read_ply
+from plenodepth.pipeline import PipelineConfig, align_stage, sample_map, to_display
+from plenodepth.sparse.checkpoint import save_model
+from plenodepth.sparse.model import MicrolensDepthNet, ModelConfig
+from plenodepth.sparse_depth import SparseDepth, depth_at
+from plenodepth.stacks import demosaic_capture
+
+SIZE = (192, 176)
+
+
+@pytest.fixture(scope="module")
+def capture_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from plenodepth.simulate import Scene, render_capture
+
+    cam = Camera.preset("r5-like").with_sensor(*SIZE)
+    cap = render_capture(Scene.slanted_plane(0.6, tilt_x_deg=10.0, tilt_y_deg=35.0), cam, samples=8, seed=3)
+    folder = tmp_path_factory.mktemp("caps") / "cap"
+    cap.write(folder)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    import torch
+
+    torch.manual_seed(0)
+    cfg = ModelConfig.preset("tiny", target_mean=float(np.log(0.7)), target_std=0.3)
+    path = tmp_path_factory.mktemp("model") / "m.safetensors"
+    card = {"camera": Camera.preset("r5-like").to_dict(), "rings": 1, "name": "tiny-random",
+            "texture_threshold": 0.0}  # fmt: skip
+    save_model(MicrolensDepthNet(cfg).eval(), path, card)
+    return path
+
+
+def _lens_truth(capture: Capture) -> tuple[np.ndarray, SparseDepth]:
+    grid = capture.grid
+    idx = np.nonzero(grid.stack_inside(23, 1))[0]
+    xy = grid.centres[idx]
+    # Inverse depth of a plane is linear in pixel coordinates, so a bilinear read is exact.
+    z = 1.0 / sample_map(1.0 / capture.depth_gt, xy)
+    sparse = SparseDepth(xy=xy, z_m=z.astype(np.float32), texture=np.ones(len(idx), np.float32),
+                         kept=np.isfinite(z), lens_index=idx, method="truth")  # fmt: skip
+    return z, sparse
+
+
+def test_natural_image_matches_simulator_with_true_depth(capture_dir: Path) -> None:
+    cap = load_capture(capture_dir)
+    cam, grid = cap.camera, cap.grid
+    image = demosaic_capture(cap)
+    v_true = cam.virtual_depth(depth_at(cap.depth_gt, grid.centres))  # exact, every lens
+    v = fill_virtual_depth(grid, v_true, np.isfinite(v_true))
+    ref = cap.natural.astype(np.float64) / 255
+    good = to_display(render_natural(image, grid, cam, v)).astype(np.float64) / 255
+    wrong = to_display(render_natural(image, grid, cam, np.full_like(v, 12.0))) / 255.0
+    inner = (slice(24, -24), slice(24, -24))  # lenses near the crop edge lack neighbours
+    p_good, p_wrong = psnr(good[inner], ref[inner]), psnr(wrong[inner], ref[inner])
+    assert p_good > 22.0, p_good
+    assert p_good > p_wrong + 3.0, (p_good, p_wrong)
+
+
+def test_align_stage_recovers_metric_depth_from_exact_points(capture_dir: Path) -> None:
+    cap = load_capture(capture_dir)
+    z, sparse = _lens_truth(cap)
+    # A relative prior with an unknown scale and shift of the true inverse depth.
+    prior = (3.0 * (1.0 / cap.depth_gt) - 0.7).astype(np.float32)
+    depth, info = align_stage(prior, sparse, PipelineConfig(align="theil-sen"))
+    assert info["slope"] == pytest.approx(1 / 3, rel=1e-3)
+    ok = np.isfinite(cap.depth_gt)
+    rel = np.abs(depth[ok] - cap.depth_gt[ok]) / cap.depth_gt[ok]
+    assert np.median(rel) < 2e-3
+
+
+def test_outputs_formats(tmp_path: Path) -> None:
+    depth = np.array([[0.5, np.nan], [1.2345, 70.0]], np.float32)
+    np.testing.assert_array_equal(depth_to_png16(depth), [[500, 0], [1234, 65535]])
+    rgb = np.full((2, 2, 3), 7, np.uint8)
+    pts, cols = point_cloud(depth, rgb, focal_px=100.0, principal_px=(0.5, 0.5))
+    assert len(pts) == 3
+    np.testing.assert_allclose(pts[0], [(0 - 0.5) * 0.5 / 100, (0 - 0.5) * 0.5 / 100, 0.5])
+    back_pts, back_cols = read_ply(ply_bytes(pts, cols))
+    np.testing.assert_array_equal(back_pts, pts)
+    np.testing.assert_array_equal(back_cols, cols)
+
+
+def test_predict_end_to_end(capture_dir: Path, tiny_model: Path, tmp_path: Path,
+                            capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    out = tmp_path / "out"
+    args = ["predict", str(capture_dir), "--out", str(out), "--model", str(tiny_model),
+            "--prior", "guided"]  # fmt: skip
+    assert main(args) == 0
+    for name in ("sparse.csv", "depth.npy", "depth.png", "depth_preview.png", "natural.png",
+                 "points.ply", "report.json"):  # fmt: skip
+        assert (out / name).is_file(), name
+    depth = np.load(out / "depth.npy")
+    assert depth.shape == (SIZE[1], SIZE[0]) and depth.dtype == np.float32
+    report = json.loads((out / "report.json").read_text())
+    assert report["counts"]["sparse_points"] > 10
+    assert {"sparse", "natural", "prior", "align", "total"} <= set(report["timings_s"])
+    assert report["metrics"]["dense"]["n"] > 0
+    pts, _ = read_ply((out / "points.ply").read_bytes())
+    assert len(pts) == report["counts"]["valid_dense_pixels"]
+    rows = (out / "sparse.csv").read_text().splitlines()
+    assert rows[0] == "x,y,z_m,texture,kept" and len(rows) == report["counts"]["sparse_points"] + 1
+    # Never overwrite without --force; with it, it works.
+    capsys.readouterr()
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--force" in err and len(err.splitlines()) == 1
+    assert main([*args, "--force"]) == 0
+
+
+def test_predict_bad_inputs_give_one_line_and_no_output(
+    capture_dir: Path, tiny_model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    broken = tmp_path / "broken"
+    shutil.copytree(capture_dir, broken)
+    (broken / "calibration.json").unlink()
+    cases = [
+        ([str(broken)], "calibration.json"),
+        ([str(capture_dir / "raw.png")], "--calibration"),
+        ([str(capture_dir / "raw.png"), "--calibration", str(tmp_path / "none.json")],
+         "not found"),
+    ]  # fmt: skip
+    # A calibration for another image size.
+    other = tmp_path / "other"
+    from plenodepth.calibration import Calibration, save_calibration
+
+    save_calibration(Calibration.for_camera(Camera.preset("r5-like"), (100, 100)),
+                     other.with_suffix(".json"))  # fmt: skip
+    cases.append(([str(capture_dir / "raw.png"), "--calibration", str(other.with_suffix(".json"))],
+                  "calibration is for 100x100"))  # fmt: skip
+    # A model trained for another camera.
+    foreign = tmp_path / "foreign.safetensors"
+    card = {"camera": Camera.preset("r12-a").to_dict(), "rings": 1}
+    save_model(MicrolensDepthNet(ModelConfig.preset("tiny")), foreign, card)
+    cases.append(([str(capture_dir), "--model", str(foreign)], "trained for camera 'r12-a'"))
+    for i, (extra, needle) in enumerate(cases):
+        out = tmp_path / f"out{i}"
+        argv = ["predict", *extra, "--out", str(out), "--prior", "guided"]
+        if "--model" not in extra:
+            argv += ["--model", str(tiny_model)]
+        capsys.readouterr()
+        assert main(argv) == 2, extra
+        err = capsys.readouterr().err.strip()
+        assert needle in err and len(err.splitlines()) == 1, err
+        assert not out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging leftovers
