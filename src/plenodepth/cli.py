@@ -21,6 +21,7 @@ COMMANDS: tuple[tuple[str, str], ...] = (
     ("simulate", "plenodepth.commands.simulate"),
     ("stacks", "plenodepth.commands.stacks"),
     ("train", "plenodepth.commands.train"),
+    ("predict", "plenodepth.commands.predict"),
 )
 
 

@@ -3,39 +3,84 @@
 from __future__ import annotations
 
 import argparse
+import time
+from pathlib import Path
 
 HELP = "simulate one r5-like capture and run the single-shot pipeline on it"
 DESCRIPTION = """\
-Simulate one capture of the default r5-like camera with a fixed seed, run the single-shot
-pipeline on it (flower stacks -> Microlens Depth Network -> natural image -> relative prior ->
-Theil-Sen alignment -> dense metric depth) and compare with the simulator's exact ground truth.
+Simulate one capture of the default r5-like camera with a fixed seed (or take --capture), run
+the single-shot pipeline on it with the shipped weights (flower stacks -> Microlens Depth
+Network -> texture filter -> natural image -> relative prior -> Theil-Sen alignment -> dense
+metric depth), compare with the simulator's exact ground truth and print a short table.
 
-Not every stage has landed yet: the command says which stages it can run today.
+Needs no network: without cached Depth Anything weights the prior falls back to the guided
+(edge-aware) densification, and says so.
+
+Writes OUT/capture/ (the simulated capture folder) and OUT/result/ (the files of
+`plenodepth predict`).
 """
+
+DEFAULT_SIZE = (1024, 1024)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
+    parser.add_argument("--capture", help="use this capture folder instead of simulating one")
+    parser.add_argument("--seed", type=int, default=2024, help="scene seed (default: 2024)")
+    parser.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), default=DEFAULT_SIZE,
+                        help="simulated sensor crop (default: 1024 1024; full: 2048 2048)")  # fmt: skip
+    parser.add_argument("--samples", type=int, default=16, help="rays per pixel (default: 16)")
+    parser.add_argument("--sparse", default="network", choices=("network", "geometric"))
+    parser.add_argument("--prior", default="auto", choices=("auto", "depth-anything", "guided"))
+    parser.add_argument("--device", default="auto", help="auto, cpu, cuda ...")
+    parser.add_argument("--force", action="store_true", help="overwrite an existing OUT")
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..calibration import Calibration
-    from ..optics import Camera
+    from ..capture import load_capture
+    from ..errors import PlenodepthError
+    from ..io import staged_output_dir
+    from ..pipeline import PipelineConfig, run_pipeline, write_outputs
+    from .predict import format_summary
 
-    camera = Camera.preset("r5-like")
-    calib = Calibration.for_camera(camera)
-    grid = calib.grid
-    z = [0.3, 0.5, 1.0, 2.0]
-    print("plenodepth demo: default camera 'r5-like'")
-    print(
-        f"  sensor {camera.width_px}x{camera.height_px} px, micro-image pitch "
-        f"{camera.micro_image_pitch_px:.2f} px, {grid.n_lenses} micro-images, "
-        f"{int(grid.stack_inside(23, 1).sum())} complete flower stacks"
-    )
-    for zi, vi in zip(z, camera.virtual_depth(z), strict=True):
-        err = float(camera.depth_error_from_disparity_error(zi)) * 1e3
-        print(f"  z = {zi:4.1f} m  ->  virtual depth {vi:5.2f}, 0.1 px disparity = {err:5.1f} mm")
-    print("Stages available in this build: optics, microlens grid, calibration.")
-    print("Planned: simulate -> flower stacks -> sparse network -> natural image -> prior -> "
-          f"alignment -> dense depth written to {args.out}/")
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise PlenodepthError(f"{out} already exists; pass --force to overwrite it or --out DIR")
+    t0 = time.perf_counter()
+    with staged_output_dir(out, force=args.force) as tmp:
+        if args.capture:
+            capture = load_capture(args.capture)
+            print(f"plenodepth demo: capture {args.capture}")
+        else:
+            capture = _simulate(args, tmp / "capture")
+        result = run_pipeline(
+            capture,
+            PipelineConfig(sparse=args.sparse, prior=args.prior, device=args.device),
+        )
+        for note in result.notes:
+            print(f"note: {note}")
+        write_outputs(result, capture, tmp / "result", extra_report={"demo": vars_of(args)})
+    print(format_summary(result))
+    print(f"total {time.perf_counter() - t0:.1f} s; files in {out}/result/ "
+          "(depth_preview.png, points.ply, report.json ...)")  # fmt: skip
     return 0
+
+
+def _simulate(args: argparse.Namespace, folder: Path):  # noqa: ANN202 - Capture
+    from ..capture import load_capture
+    from ..simulate import Scene, render_capture
+    from ..simulate.dataset import resolve_camera
+
+    camera = resolve_camera("r5-like", args.size)
+    print(f"plenodepth demo: simulating an r5-like capture ({camera.width_px}x{camera.height_px} "
+          f"px, {args.samples} rays/px, seed {args.seed}) ...")  # fmt: skip
+    t = time.perf_counter()
+    capture = render_capture(Scene.random(args.seed, camera), camera, samples=args.samples,
+                             seed=args.seed)  # fmt: skip
+    capture.write(folder)
+    print(f"  rendered in {time.perf_counter() - t:.1f} s")
+    return load_capture(folder)
+
+
+def vars_of(args: argparse.Namespace) -> dict:
+    return {k: v for k, v in vars(args).items() if not k.startswith("_")}

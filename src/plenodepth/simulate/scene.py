@@ -1,0 +1,553 @@
+"""Scenes for the simulator: textured primitives in the camera frame, sampling, ray intersection.
+
+Coordinates are the *camera frame* in metres (see :mod:`plenodepth.simulate.render`): the
+main-lens centre at the origin, ``+Z`` along the optical axis into the scene (``Z`` is the
+metric depth), ``+X`` right and ``+Y`` down as seen in the natural image. A scene is a background
+wall (an unbounded plane behind everything) plus bounded primitives: rectangles (fronto-parallel
+or slanted), oriented boxes and spheres, each with a :class:`TextureSpec`. Lighting is a simple
+Lambertian model, ``ambient + (1 - ambient) max(0, n . l)``; ``ambient = 1`` gives flat shading,
+so radiance equals the texture's reflectance exactly (the test scenes use that).
+
+Ray intersection works on torch tensors holding one component per tensor (``o = (ox, oy, oz)``,
+``d = (dx, dy, dz)``), which keeps every operation elementwise and contiguous, hence fast and
+deterministic on any number of threads. Missing rays get ``t = inf``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+
+from ..errors import PlenodepthError
+from ..optics import Camera
+from .textures import PHOTOS, PROCEDURAL, TextureLibrary, TextureSpec
+
+Vec3 = tuple[float, float, float]
+Comps = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+
+#: Hits closer than this (m) are ignored (self-intersection guard; scenes start at 0.3 m).
+T_EPS = 1e-6
+#: Nearest depth scene sampling places anything at (m) and the default wall-depth range.
+Z_NEAR_M = 0.3
+WALL_Z_RANGE_M = (1.1, 2.0)
+
+
+def _vec(v: Sequence[float]) -> Vec3:
+    a = tuple(float(x) for x in v)
+    if len(a) != 3:
+        raise PlenodepthError(f"expected a 3-vector, got {v!r}")
+    return a  # type: ignore[return-value]
+
+
+def _unit(v: Sequence[float]) -> Vec3:
+    a = np.asarray(v, dtype=np.float64)
+    norm = float(np.linalg.norm(a))
+    if not norm > 0:
+        raise PlenodepthError(f"expected a non-zero direction, got {v!r}")
+    # Leave unit vectors bit-exact so scene JSON round trips compare equal.
+    return _vec(a if abs(norm - 1.0) < 1e-12 else a / norm)
+
+
+def _dot(a: Vec3, b: Comps) -> torch.Tensor:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def rotation_matrix(axis: Sequence[float], angle_rad: float) -> np.ndarray:
+    """Rodrigues rotation about ``axis`` by ``angle_rad`` (right-handed)."""
+    k = np.asarray(axis, dtype=np.float64)
+    k = k / np.linalg.norm(k)
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle_rad) * kx + (1 - math.cos(angle_rad)) * kx @ kx
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A rotation drawn uniformly from SO(3) (normalised Gaussian quaternion)."""
+    q = rng.standard_normal(4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+# ------------------------------------------------------------------------------ primitives
+@dataclass(frozen=True)
+class Rectangle:
+    """A planar rectangle (``half_size`` in metres along ``u_axis``, ``v_axis``), or an unbounded
+    plane when ``half_size`` is None (the background wall). The normal is ``u x v``."""
+
+    centre: Vec3
+    u_axis: Vec3
+    v_axis: Vec3
+    half_size: tuple[float, float] | None
+    texture: TextureSpec = field(default_factory=TextureSpec)
+    kind: ClassVar[str] = "rectangle"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "centre", _vec(self.centre))
+        object.__setattr__(self, "u_axis", _unit(self.u_axis))
+        object.__setattr__(self, "v_axis", _unit(self.v_axis))
+        if self.half_size is not None:
+            object.__setattr__(self, "half_size", tuple(float(h) for h in self.half_size))
+
+    @cached_property
+    def normal(self) -> Vec3:
+        return _unit(np.cross(self.u_axis, self.v_axis))
+
+    def bounding_sphere(self) -> tuple[Vec3, float] | None:
+        if self.half_size is None:
+            return None
+        return self.centre, float(math.hypot(*self.half_size))
+
+    def intersect(self, o: Comps, d: Comps) -> torch.Tensor:
+        n = self.normal
+        den = _dot(n, d)
+        t = (float(np.dot(n, self.centre)) - _dot(n, o)) / den
+        ok = t > T_EPS
+        if self.half_size is not None:
+            hu, hv = self.half_size
+            c = self.centre
+            rel = tuple(o[i] + t * d[i] - c[i] for i in range(3))
+            ok = ok & (torch.abs(_dot(self.u_axis, rel)) <= hu)
+            ok = ok & (torch.abs(_dot(self.v_axis, rel)) <= hv)
+        return torch.where(ok, t, torch.inf)
+
+    def surface(self, p: Comps) -> tuple[torch.Tensor, torch.Tensor, Comps]:
+        """Surface coordinates (m) and normal at hit points ``p``."""
+        c = self.centre
+        rel = tuple(p[i] - c[i] for i in range(3))
+        n = self.normal
+        ones = torch.ones_like(p[0])
+        return _dot(self.u_axis, rel), _dot(self.v_axis, rel), (n[0] * ones, n[1] * ones,
+                                                                  n[2] * ones)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "centre": list(self.centre),
+            "u_axis": list(self.u_axis),
+            "v_axis": list(self.v_axis),
+            "half_size": None if self.half_size is None else list(self.half_size),
+            "texture": self.texture.to_dict(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Rectangle:
+        hs = d.get("half_size")
+        return cls(
+            centre=_vec(d["centre"]),
+            u_axis=_vec(d["u_axis"]),
+            v_axis=_vec(d["v_axis"]),
+            half_size=None if hs is None else (float(hs[0]), float(hs[1])),
+            texture=TextureSpec.from_dict(d["texture"]),
+        )
+
+
+@dataclass(frozen=True)
+class Box:
+    """An oriented box: ``world = centre + R @ local`` with ``|local_i| <= half_extents_i``."""
+
+    centre: Vec3
+    rotation: tuple[Vec3, Vec3, Vec3]  # rows of R
+    half_extents: Vec3
+    texture: TextureSpec = field(default_factory=TextureSpec)
+    kind: ClassVar[str] = "box"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "centre", _vec(self.centre))
+        r = np.asarray(self.rotation, dtype=np.float64).reshape(3, 3)
+        if not np.allclose(r @ r.T, np.eye(3), atol=1e-9):
+            raise PlenodepthError("box rotation must be an orthonormal 3x3 matrix")
+        object.__setattr__(self, "rotation", tuple(_vec(row) for row in r))
+        object.__setattr__(self, "half_extents", _vec(self.half_extents))
+
+    def bounding_sphere(self) -> tuple[Vec3, float] | None:
+        return self.centre, float(np.linalg.norm(self.half_extents))
+
+    def _axis(self, i: int) -> Vec3:
+        r = self.rotation
+        return (r[0][i], r[1][i], r[2][i])  # column i of R: local axis i in world
+
+    def _local(self, o: Comps, d: Comps) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        c = self.centre
+        rel = tuple(o[i] - c[i] for i in range(3))
+        ol = [_dot(self._axis(i), rel) for i in range(3)]
+        dl = [_dot(self._axis(i), d) for i in range(3)]
+        return ol, dl
+
+    def intersect(self, o: Comps, d: Comps) -> torch.Tensor:
+        ol, dl = self._local(o, d)
+        t_near = torch.full_like(o[0], -torch.inf)
+        t_far = torch.full_like(o[0], torch.inf)
+        for i in range(3):
+            h = self.half_extents[i]
+            inv = 1.0 / dl[i]
+            t1 = (-h - ol[i]) * inv
+            t2 = (h - ol[i]) * inv
+            t_near = torch.maximum(t_near, torch.minimum(t1, t2))
+            t_far = torch.minimum(t_far, torch.maximum(t1, t2))
+        ok = (t_near <= t_far) & (t_near > T_EPS)  # NaN (ray in a slab face) compares False
+        return torch.where(ok, t_near, torch.inf)
+
+    def surface(self, p: Comps) -> tuple[torch.Tensor, torch.Tensor, Comps]:
+        c = self.centre
+        rel = tuple(p[i] - c[i] for i in range(3))
+        loc = torch.stack([_dot(self._axis(i), rel) / self.half_extents[i] for i in range(3)])
+        face = torch.argmax(torch.abs(loc), dim=0)
+        sign = torch.sign(loc.gather(0, face[None])[0])
+        scaled = [loc[i] * self.half_extents[i] for i in range(3)]
+        # The two in-face coordinates; each face gets its own patch of the texture.
+        u = torch.where(face == 0, scaled[1], scaled[0])
+        v = torch.where(face == 2, scaled[1], scaled[2])
+        shift = (face.to(u.dtype) * 2 + (sign > 0).to(u.dtype)) * 0.173
+        axes = [self._axis(i) for i in range(3)]
+        n = tuple(
+            sign * torch.where(face == 0, axes[0][k], torch.where(face == 1, axes[1][k],
+                                                                   axes[2][k]))
+            for k in range(3)
+        )
+        return u + shift, v + shift, n  # type: ignore[return-value]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "centre": list(self.centre),
+            "rotation": [list(r) for r in self.rotation],
+            "half_extents": list(self.half_extents),
+            "texture": self.texture.to_dict(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Box:
+        return cls(
+            centre=_vec(d["centre"]),
+            rotation=tuple(_vec(r) for r in d["rotation"]),  # type: ignore[arg-type]
+            half_extents=_vec(d["half_extents"]),
+            texture=TextureSpec.from_dict(d["texture"]),
+        )
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """A sphere; texture coordinates are arc lengths (m) in longitude and latitude."""
+
+    centre: Vec3
+    radius: float
+    texture: TextureSpec = field(default_factory=TextureSpec)
+    kind: ClassVar[str] = "sphere"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "centre", _vec(self.centre))
+        if not self.radius > 0:
+            raise PlenodepthError(f"sphere radius must be > 0, got {self.radius}")
+        object.__setattr__(self, "radius", float(self.radius))
+
+    def bounding_sphere(self) -> tuple[Vec3, float] | None:
+        return self.centre, self.radius
+
+    def intersect(self, o: Comps, d: Comps) -> torch.Tensor:
+        c = self.centre
+        oc = tuple(o[i] - c[i] for i in range(3))
+        a = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+        b = oc[0] * d[0] + oc[1] * d[1] + oc[2] * d[2]
+        cc = oc[0] * oc[0] + oc[1] * oc[1] + oc[2] * oc[2] - self.radius**2
+        disc = b * b - a * cc
+        t = (-b - torch.sqrt(torch.clamp(disc, min=0.0))) / a
+        return torch.where((disc >= 0) & (t > T_EPS), t, torch.inf)
+
+    def surface(self, p: Comps) -> tuple[torch.Tensor, torch.Tensor, Comps]:
+        c, r = self.centre, self.radius
+        n = tuple((p[i] - c[i]) / r for i in range(3))
+        lon = torch.atan2(n[0], -n[2])
+        lat = torch.asin(torch.clamp(n[1], -1.0, 1.0))
+        return r * lon, r * lat, n  # type: ignore[return-value]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "centre": list(self.centre),
+            "radius": self.radius,
+            "texture": self.texture.to_dict(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Sphere:
+        return cls(centre=_vec(d["centre"]), radius=float(d["radius"]),
+                   texture=TextureSpec.from_dict(d["texture"]))
+
+
+Primitive = Rectangle | Box | Sphere
+_KINDS: dict[str, type[Rectangle] | type[Box] | type[Sphere]] = {
+    "rectangle": Rectangle,
+    "box": Box,
+    "sphere": Sphere,
+}
+
+
+# ------------------------------------------------------------------------------ scene
+@dataclass(frozen=True)
+class Scene:
+    """Textured primitives in the camera frame (metres) with Lambertian lighting.
+
+    ``light_dir`` points from the surfaces towards a distant light; ``ambient`` in [0, 1].
+    """
+
+    primitives: tuple[Primitive, ...]
+    ambient: float = 1.0
+    light_dir: Vec3 = (0.0, 0.0, -1.0)
+    name: str = "scene"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "primitives", tuple(self.primitives))
+        object.__setattr__(self, "light_dir", _unit(self.light_dir))
+        if not self.primitives:
+            raise PlenodepthError("a scene needs at least one primitive")
+        if not 0.0 <= self.ambient <= 1.0:
+            raise PlenodepthError(f"ambient must be in [0, 1], got {self.ambient}")
+
+    # ---------------------------------------------------------------- serialisation
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "ambient": self.ambient,
+            "light_dir": list(self.light_dir),
+            "primitives": [p.to_dict() for p in self.primitives],
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Scene:
+        try:
+            prims = tuple(_KINDS[p["kind"]].from_dict(p) for p in data["primitives"])
+            return cls(
+                primitives=prims,
+                ambient=float(data.get("ambient", 1.0)),
+                light_dir=_vec(data.get("light_dir", (0.0, 0.0, -1.0))),
+                name=str(data.get("name", "scene")),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise PlenodepthError(f"scene description is incomplete or malformed: {exc}") from None
+
+    # ---------------------------------------------------------------- test scenes
+    @classmethod
+    def plane(cls, z_m: float, texture: TextureSpec | None = None) -> Scene:
+        """One fronto-parallel textured plane at depth ``z_m`` filling the view, flat-lit.
+
+        The default texture is fractal noise whose texels cover about 2 natural-frame pixels of
+        the r5-like camera at that depth (tile width ``0.25 z``).
+        """
+        tex = texture or TextureSpec("noise", seed=1, span_m=0.25 * z_m)
+        wall = Rectangle((0.0, 0.0, z_m), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), None, tex)
+        return cls((wall,), ambient=1.0, name=f"plane z={z_m:g} m")
+
+    @classmethod
+    def slanted_plane(
+        cls,
+        z_m: float,
+        tilt_x_deg: float = 0.0,
+        tilt_y_deg: float = 30.0,
+        texture: TextureSpec | None = None,
+    ) -> Scene:
+        """An unbounded plane through ``(0, 0, z_m)``, turned ``tilt_x_deg`` about the X axis
+        and then ``tilt_y_deg`` about the Y axis, flat-lit (depth varies across the view)."""
+        r = rotation_matrix((0, 1, 0), math.radians(tilt_y_deg)) @ rotation_matrix(
+            (1, 0, 0), math.radians(tilt_x_deg)
+        )
+        tex = texture or TextureSpec("noise", seed=2, span_m=0.25 * z_m)
+        wall = Rectangle((0.0, 0.0, z_m), r[:, 0], r[:, 1], None, tex)
+        return cls((wall,), ambient=1.0, name=f"slanted plane z={z_m:g} m")
+
+    @classmethod
+    def random(
+        cls,
+        seed: int,
+        camera: Camera,
+        textures: TextureLibrary | None = None,
+        n_objects: tuple[int, int] = (3, 8),
+        weak_fraction: float = 0.12,
+    ) -> Scene:
+        """A random scene filling ``camera``'s view (its sensor crop), depths 0.3-2 m.
+
+        Depths are uniform in inverse depth (uniform in virtual depth); a slightly slanted wall
+        closes the scene so ground truth is almost never NaN. About ``weak_fraction`` of the
+        surfaces get deliberately weak (near-uniform) textures.
+        """
+        return sample_scene(
+            np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed), 1]))),
+            camera,
+            textures or TextureLibrary(),
+            n_objects=n_objects,
+            weak_fraction=weak_fraction,
+            name=f"random seed={seed}",
+        )
+
+    # ---------------------------------------------------------------- intersection
+    def intersect(
+        self, o: Comps, d: Comps, active: Sequence[bool] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Nearest hit ``(t, primitive index)``; ``t = inf`` and index ``-1`` where none.
+
+        ``active`` (one flag per primitive) skips primitives known to miss these rays.
+        """
+        t_best = torch.full_like(o[0], torch.inf)
+        idx = torch.full(o[0].shape, -1, dtype=torch.int64)
+        for k, prim in enumerate(self.primitives):
+            if active is not None and not active[k]:
+                continue
+            t = prim.intersect(o, d)
+            closer = t < t_best
+            t_best = torch.where(closer, t, t_best)
+            idx = torch.where(closer, k, idx)
+        return t_best, idx
+
+    def active(self, o: Comps, d: Comps) -> list[bool]:
+        """Primitives that rays ``(ox, oy, 0) + Z (sx, sy, 1)`` with these origins and slopes
+        may hit (:func:`may_hit` on the rays' bounding boxes)."""
+        if o[0].numel() == 0:
+            return [False] * len(self.primitives)
+        ox, oy, sx, sy = (_bounds(c) for c in (o[0], o[1], d[0], d[1]))
+        return [
+            may_hit(p, (ox[0], oy[0]), (ox[1], oy[1]), (sx[0], sy[0]), (sx[1], sy[1]))
+            for p in self.primitives
+        ]
+
+    def depth(self, o: Comps, d: Comps, cull: bool = False) -> torch.Tensor:
+        """Depth ``Z`` of the first hit along each ray (NaN where nothing is hit).
+
+        ``cull`` skips primitives by :meth:`active` (only for rays with ``o_z = 0``, ``d_z = 1``).
+        """
+        t, idx = self.intersect(o, d, self.active(o, d) if cull else None)
+        z = o[2] + t * d[2]
+        return torch.where(idx >= 0, z, torch.nan)
+
+
+def _bounds(x: torch.Tensor) -> tuple[float, float]:
+    lo, hi = torch.aminmax(x)
+    return float(lo), float(hi)
+
+
+def may_hit(
+    prim: Primitive,
+    o_lo: tuple[float, float],
+    o_hi: tuple[float, float],
+    s_lo: tuple[float, float],
+    s_hi: tuple[float, float],
+) -> bool:
+    """Conservative test: can any ray ``(ox, oy, 0) + Z (sx, sy, 1)`` with origins and slopes
+    in the given boxes hit ``prim``? Used to skip primitives per tile of rays."""
+    sphere = prim.bounding_sphere()
+    if sphere is None:
+        return True
+    c, r = sphere
+    z_lo, z_hi = c[2] - r, c[2] + r
+    if z_hi <= 0:
+        return False
+    z_lo = max(z_lo, 1e-3)
+    for axis in range(2):
+        lo_edge = c[axis] - r - o_hi[axis]
+        hi_edge = c[axis] + r - o_lo[axis]
+        # Slopes reaching [c - r, c + r] somewhere in depth [z_lo, z_hi]; extremes at the ends.
+        need_lo = min(lo_edge / z_lo, lo_edge / z_hi)
+        need_hi = max(hi_edge / z_lo, hi_edge / z_hi)
+        if s_hi[axis] < need_lo or s_lo[axis] > need_hi:
+            return False
+    return True
+
+
+# ------------------------------------------------------------------------------ sampling
+def _random_texture(
+    rng: np.random.Generator,
+    textures: TextureLibrary,
+    z_m: float,
+    focal_px: float,
+    weak_fraction: float,
+) -> TextureSpec:
+    r = rng.random()
+    if textures.user_files and r < 0.5:
+        kind, name = "file", str(textures.user_files[int(rng.integers(len(textures.user_files)))])
+    elif r < 0.75:
+        kind, name = "photo", str(PHOTOS[int(rng.integers(len(PHOTOS)))])
+    else:
+        kind, name = str(PROCEDURAL[int(rng.integers(len(PROCEDURAL) - 1))]), ""
+    seed = int(rng.integers(2**31))
+    contrast = 1.0
+    if rng.random() < weak_fraction:
+        contrast = float(rng.uniform(0.0, 0.05))
+    gain = float(rng.uniform(0.55, 1.0))
+    probe = TextureSpec(kind, name, seed)
+    # One texel covers 1-4 natural-frame pixels at this depth (a pixel spans z / f metres).
+    texel_m = float(rng.uniform(1.0, 4.0)) * z_m / focal_px
+    span = textures.width_px(probe) * texel_m
+    return TextureSpec(
+        kind,
+        name,
+        seed,
+        span_m=span,
+        rotation_rad=float(rng.uniform(-np.pi, np.pi)),
+        offset=(float(rng.random()), float(rng.random())),
+        gain=gain,
+        contrast=contrast,
+    )
+
+
+def _inverse_uniform(rng: np.random.Generator, z_lo: float, z_hi: float) -> float:
+    return float(1.0 / rng.uniform(1.0 / z_hi, 1.0 / z_lo))
+
+
+def sample_scene(
+    rng: np.random.Generator,
+    camera: Camera,
+    textures: TextureLibrary,
+    n_objects: tuple[int, int] = (3, 8),
+    weak_fraction: float = 0.12,
+    name: str = "random",
+) -> Scene:
+    """See :meth:`Scene.random`; draws everything from ``rng``."""
+    f = camera.natural_focal_px
+    tan_x = 0.5 * camera.width_px / f
+    tan_y = 0.5 * camera.height_px / f
+    tan_min = min(tan_x, tan_y)
+
+    z_wall = _inverse_uniform(rng, *WALL_Z_RANGE_M)
+    tilt = math.radians(float(rng.uniform(0.0, 15.0)))
+    axis_angle = float(rng.uniform(0, 2 * np.pi))
+    r_wall = rotation_matrix((math.cos(axis_angle), math.sin(axis_angle), 0.0), tilt)
+    prims: list[Primitive] = [
+        Rectangle((0.0, 0.0, z_wall), r_wall[:, 0], r_wall[:, 1], None,
+                  _random_texture(rng, textures, z_wall, f, weak_fraction))
+    ]
+    z_max = 0.92 * z_wall * (1.0 - math.tan(tilt) * math.hypot(tan_x, tan_y))
+    n = int(rng.integers(n_objects[0], n_objects[1] + 1))
+    for _ in range(n):
+        kind = rng.choice(["rect", "slanted", "box", "sphere"], p=[0.3, 0.25, 0.25, 0.2])
+        z = _inverse_uniform(rng, Z_NEAR_M, max(z_max, Z_NEAR_M * 1.2))
+        size = float(rng.uniform(0.12, 0.5)) * tan_min * z  # half-size: a fraction of the view
+        cx = float(rng.uniform(-1.0, 1.0)) * tan_x * z
+        cy = float(rng.uniform(-1.0, 1.0)) * tan_y * z
+        tex = _random_texture(rng, textures, z, f, weak_fraction)
+        if kind in ("rect", "slanted"):
+            spin = rotation_matrix((0, 0, 1), float(rng.uniform(-np.pi, np.pi)))
+            rot = spin
+            if kind == "slanted":
+                ang = float(rng.uniform(0, 2 * np.pi))
+                tilt_o = math.radians(float(rng.uniform(15.0, 60.0)))
+                rot = rotation_matrix((math.cos(ang), math.sin(ang), 0.0), tilt_o) @ spin
+            half = (size * float(rng.uniform(0.6, 1.4)), size * float(rng.uniform(0.6, 1.4)))
+            prims.append(Rectangle((cx, cy, z), rot[:, 0], rot[:, 1], half, tex))
+        elif kind == "box":
+            half_e = size * rng.uniform(0.4, 1.0, size=3)
+            z_c = max(z, Z_NEAR_M + float(np.linalg.norm(half_e)))
+            prims.append(Box((cx, cy, z_c), tuple(random_rotation(rng)), tuple(half_e), tex))
+        else:
+            z_c = max(z, Z_NEAR_M + size)
+            prims.append(Sphere((cx, cy, z_c), size, tex))
+    light = (float(rng.uniform(-0.6, 0.6)), float(rng.uniform(-0.6, 0.6)), -1.0)
+    return Scene(tuple(prims), ambient=float(rng.uniform(0.35, 0.65)), light_dir=light, name=name)
