@@ -43,7 +43,7 @@ from plenodepth.simulate.dataset import (
     resolve_camera,
     shard_indices,
 )
-from plenodepth.simulate.render import reach_px
+from plenodepth.simulate.render import reach_px, rim_px
 
 R5 = Camera.preset("r5-like")
 SIZE = 192
@@ -109,6 +109,15 @@ def test_white_image_centres_and_pitch(white_capture, cam: Camera, calib: Calibr
     assert pitch == pytest.approx(cam.micro_image_pitch_px, abs=0.01)  # measured 0.001 px off
 
 
+def test_white_image_follows_a_rotated_shifted_grid(cam: Camera) -> None:
+    """The calibration's grid places the microlenses: a rotated, shifted MLA renders there."""
+    grid = MicrolensGrid.for_camera(cam, rotation_rad=0.012, reference_px=(95.8, 95.1))
+    white = white_irradiance(cam, grid)
+    lenses = np.nonzero(grid.crop_inside(int(grid.pitch_px) + 2))[0]
+    err = _centroids(white, grid, lenses) - grid.centres[lenses]
+    assert float(np.sqrt(np.mean(np.sum(err**2, axis=1)))) < 0.05
+
+
 def test_white_image_fits_with_calibration_module(white_capture, calib: Calibration) -> None:
     white_mod = pytest.importorskip("plenodepth.calibration.white")
     result = white_mod.calibrate_white_image(white_capture.white)
@@ -128,7 +137,7 @@ def test_white_profile_radius_and_soft_rim(cam: Camera, calib: Calibration) -> N
     for t in range(3):
         m = (idx >= 0) & inside[idx] & (grid.types[idx] == t)
         expected = white_profile(cam, rho[m], t)
-        # Box filter over the pixel vs the profile at the pixel centre: <= 0.03 measured.
+        # Box filter over the pixel vs the profile at the pixel centre: <= 0.015 measured.
         assert np.abs(white[m] - expected).max() < 0.05
         bins = np.arange(6.0, 14.0, 0.25)
         which = np.digitize(rho[m], bins)
@@ -157,11 +166,7 @@ def test_dark_gaps_appear_where_no_lens_reaches() -> None:
     h, w = cap.white.shape
     yy, xx = np.mgrid[0:h, 0:w]
     xy = np.stack([xx.ravel(), yy.ravel()], 1).astype(np.float64)
-    rim = [
-        0.5 * cam.pitch_mm * (cam.sensor_distance_mm / cam.mla_distance_mm + 1.0 / v)
-        / cam.pixel_size_mm
-        for v in cam.lens_virtual_depths
-    ]
+    rim = [rim_px(cam, t) for t in range(3)]  # 5.2 / 3.8 / 2.3 px
     axial = np.rint(grid.xy_to_axial(xy)).astype(np.int64)
     margin = np.full(len(xy), np.inf)  # how far outside every lens's reach the pixel lies
     for da in range(-2, 3):
@@ -238,8 +243,8 @@ def test_plane_disparity_gives_virtual_depth(plane_captures, cam: Camera, calib,
     disp = float(np.median(_neighbour_disparities(_devignetted_green(plane_captures[z]), grid)))
     v_meas = float(cam.virtual_depth_from_disparity(disp, grid.pitch_px))
     v_true = float(cam.virtual_depth(z))
-    # Measured: 0.4 m +0.3 %, 0.7 m +0.4 %, 1.2 m -0.1 %, 1.8 m +0.9 % (rim vignetting of the
-    # defocused lens types shifts their images slightly at v ~ 2, a real effect).
+    # Measured: 0.4 m +0.8 %, 0.7 m -0.1 %, 1.2 m -0.5 %, 1.8 m +0.8 % (rim vignetting of the
+    # defocused lens types shifts their images slightly where patches reach the rim).
     assert v_meas == pytest.approx(v_true, rel=0.02), (disp, v_meas, v_true)
 
 
@@ -258,7 +263,7 @@ def test_in_focus_lens_type_is_sharpest(plane_captures, cam: Camera, calib, z) -
     sharpest = int(np.argmax(energy))
     lo, hi = cam.focus_range(sharpest)
     assert sharpest == int(cam.best_lens_type(v)) and lo <= v <= hi, energy
-    # Measured margins over the runner-up: 5.8x (0.4 m), 3.4x (0.9 m), 4.1x (1.8 m).
+    # Measured margins over the runner-up: 5.7x (0.4 m), 3.4x (0.9 m), 3.9x (1.8 m).
     assert max(energy) > 2.0 * sorted(energy)[-2], energy
 
 
@@ -319,7 +324,7 @@ def test_micro_image_centres_show_the_natural_image(z: float) -> None:
     diff = np.abs(raw8 - nat)
     # The raw pixel integrates ~k natural pixels (plus <1 px defocus) where natural.png
     # integrates one; with this smooth photo that and 8-bit rounding give < 1 level on average.
-    # Measured mean 0.3-0.5, max 2-3.
+    # Measured mean 0.2-0.65, max 2 (0.4 m, where k = 5.6 is largest).
     assert diff.mean() < 1.0 and diff.max() <= 4.0, (diff.mean(), diff.max())
     wrong = c - k * (p - c)  # a mirrored (inverted) micro-image would fail this check
     nat_wrong = ndimage.map_coordinates(cap.natural[..., 1].astype(float),

@@ -42,7 +42,9 @@ from .render import (
     SceneTracer,
     SensorModel,
     _rng,
+    _t,
     _tile_xy,
+    _tiles,
     natural_image,
     render_capture,
     torch_threads,
@@ -151,35 +153,32 @@ def render_pinhole(
     samples: int = 4,
     seed: int = 0,
     textures: TextureLibrary | None = None,
-    rows_per_chunk: int = 128,
+    tile_px: int = 256,
 ) -> NDArray[np.float32]:
     """``(H, W, 3)`` radiance seen by a pinhole camera ``(K, R, t)``, box-filtered per pixel."""
+    tracer = SceneTracer(scene, textures)
+    w, h = size
+    centre = -r.T @ t
+    k_inv = np.linalg.inv(k)
+    out = np.zeros((h, w, 3), dtype=np.float32)
     with torch_threads(1):
-        tracer = SceneTracer(scene, textures)
-        w, h = size
-        centre = -r.T @ t
-        k_inv = np.linalg.inv(k)
-        rng = _rng(seed, _STREAM_STEREO)
-        out = np.zeros((h, w, 3), dtype=np.float32)
-        for y0 in range(0, h, rows_per_chunk):
-            y1 = min(h, y0 + rows_per_chunk)
-            xy = _tile_xy(0, w, y0, y1)
+        for ti, (x0, x1, y0, y1) in enumerate(_tiles(w, h, tile_px)):
+            rng = _rng(seed, _STREAM_STEREO, ti)
+            xy = _tile_xy(x0, x1, y0, y1)
             acc = torch.zeros((len(xy), 3), dtype=torch.float32)
             for _ in range(samples):
                 pts = xy + rng.random(xy.shape) - 0.5
                 rays = (np.c_[pts, np.ones(len(pts))] @ k_inv.T) @ r  # camera -> plenoptic frame
-                # Same lines written as (o at Z = 0) + Z (sx, sy, 1), the form the tile culling
-                # expects (the cameras look forward, d_z > 0).
+                # The same lines as (o at Z = 0) + Z (sx, sy, 1), the form tile culling expects
+                # (the cameras look forward, d_z > 0).
                 slope = rays[:, :2] / rays[:, 2:3]
                 start = centre[None, :2] - centre[2] * slope
-                o = (torch.from_numpy(np.ascontiguousarray(start[:, 0])),
-                     torch.from_numpy(np.ascontiguousarray(start[:, 1])),
-                     torch.zeros(len(pts), dtype=torch.float64))
-                d = (torch.from_numpy(np.ascontiguousarray(slope[:, 0])),
-                     torch.from_numpy(np.ascontiguousarray(slope[:, 1])),
-                     torch.ones(len(pts), dtype=torch.float64))
+                o = (_t(start[:, 0], torch.float32), _t(start[:, 1], torch.float32),
+                     torch.zeros(len(pts)))
+                d = (_t(slope[:, 0], torch.float32), _t(slope[:, 1], torch.float32),
+                     torch.ones(len(pts)))
                 acc += tracer.radiance(o, d)
-            out[y0:y1] = (acc.numpy() / samples).reshape(y1 - y0, w, 3)
+            out[y0:y1, x0:x1] = (acc.numpy() / samples).reshape(y1 - y0, x1 - x0, 3)
     return out
 
 

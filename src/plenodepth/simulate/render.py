@@ -159,8 +159,9 @@ class SensorModel:
 
 @dataclass(frozen=True)
 class RenderConfig:
-    """Sampling and numerics. ``samples`` rays per raw pixel, ``white_samples`` for the white
-    image, ``natural_samples`` (rounded to a square) for the natural image; ``tile_px`` square
+    """Sampling and numerics. ``samples`` rays per raw pixel; ``white_samples`` rays per white
+    pixel (used only for the cos^4 weights: the passed fraction itself is exact);
+    ``natural_samples`` (rounded to a square) for the natural image; ``tile_px`` square
     tiles bound memory (and make primitive culling effective). ``cos4``: the sensor-side
     irradiance weight; ``crosstalk``: also collect the light that neighbouring microlenses throw
     onto a pixel (their soft rims overlap; see the module docstring). ``threads``: torch
@@ -260,7 +261,6 @@ def _tiles(width: int, height: int, tile: int) -> list[tuple[int, int, int, int]
 class _Lenses:
     """Per-pixel optics of a tile (float64 numpy, millimetres)."""
 
-    xy: NDArray[np.float64]  # (n, 2) pixel centres
     dq: NDArray[np.float64]  # (n, 2) pixel centre minus microlens centre, q - m
     m: NDArray[np.float64]  # (n, 2) microlens centre
     vi: NDArray[np.float64]  # (n,) virtual depth the pixel's lens type focuses
@@ -287,17 +287,23 @@ def pixel_lenses(
     q = (xy - pp) * s
     m = (centre - pp) * s * (d / (d + b))
     vi = np.asarray(camera.lens_virtual_depths)[types]
-    return _Lenses(xy=xy, dq=q - m, m=m, vi=vi, types=types)
+    return _Lenses(dq=q - m, m=m, vi=vi, types=types)
+
+
+def rim_px(camera: Camera, lens_type: int) -> float:
+    """Half-width of a micro-image's soft rim (px): ``(p/2)(B/D + 1/v_i) / s``, the pixel's ray
+    footprint radius ``(p/2)(1 + D/(v_i B))`` on the main lens seen from the sensor (``/ (s D/B)``).
+    Light reaches ``R + rim`` px from the micro-image centre, full light ends at ``R - rim``."""
+    b_over_d = camera.sensor_distance_mm / camera.mla_distance_mm
+    vi = camera.lens_virtual_depths[int(lens_type)]
+    return 0.5 * camera.pitch_mm * (b_over_d + 1.0 / vi) / camera.pixel_size_mm
 
 
 def reach_px(camera: Camera) -> float:
-    """Farthest a micro-image's light reaches from its centre (px): aperture disc radius plus
-    the widest rim, ``R + (p/2)(B/D + 1/v_i)/s``, plus the pixel's half-diagonal."""
-    rim = max(
-        0.5 * camera.pitch_mm * (camera.sensor_distance_mm / camera.mla_distance_mm + 1.0 / v)
-        for v in camera.lens_virtual_depths
-    )
-    return camera.micro_image_radius_px + rim / camera.pixel_size_mm + 0.75
+    """Farthest any micro-image's light reaches from its centre (px): ``R`` plus the widest rim
+    plus the pixel's half-diagonal (sub-pixel positions)."""
+    rim = max(rim_px(camera, t) for t in range(3))
+    return camera.micro_image_radius_px + rim + 0.75
 
 
 def crosstalk_offsets(camera: Camera, grid: MicrolensGrid) -> list[tuple[int, int]]:
@@ -789,7 +795,8 @@ def render_capture(
 
     ``camera`` is the camera as rendered (use ``camera.with_sensor(W, H)`` for a centred crop);
     ``calibration`` defaults to its nominal grid and may hold any grid (rotation, offsets) of
-    that size, which then defines where the microlenses are. Same seed -> same bytes.
+    that size, which then defines where the microlenses are. ``samples`` overrides
+    ``config.samples``. Same seed -> same bytes.
     """
     sensor = sensor or SensorModel()
     config = dataclasses.replace(config or RenderConfig(), samples=int(samples))

@@ -282,6 +282,9 @@ class TextureLibrary:
         return cls(find_texture_files(folder) if folder is not None else ())
 
     def width_px(self, spec: TextureSpec) -> int:
+        """Tile width in texels (procedural tiles are not generated just to ask)."""
+        if spec.kind in PROCEDURAL:
+            return PROCEDURAL_SIZE
         return int(base_texture(spec).shape[1])
 
     def tensor(self, spec: TextureSpec) -> torch.Tensor:

@@ -1,0 +1,76 @@
+"""Held-out sparse accuracy: the shipped network and the geometric baseline on fresh captures.
+
+Renders ``--captures`` r5-like scenes with seeds never used for training (``--seed``, default
+90000 + i), runs both sparse methods, and prints ONE JSON line with pooled metrics over the
+texture-filtered lenses (and over all lenses), plus RMSE binned by ground-truth depth next to the
+camera's 0.1 px disparity yardstick. Usage:
+``python benchmarks/eval_sparse.py [--captures 6] [--size 512 512] [--samples 16]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+from plenodepth.geometric import geometric_sparse_depth
+from plenodepth.metrics import depth_metrics
+from plenodepth.simulate import Scene, render_capture
+from plenodepth.simulate.dataset import resolve_camera
+from plenodepth.sparse.inference import predict
+
+BINS_M = (0.3, 0.5, 0.8, 1.2, 2.0)
+KEYS = ("n", "mare", "rmse_cm", "delta1", "bpr")
+
+
+def binned_rmse(z: np.ndarray, g: np.ndarray) -> list[dict[str, float]]:
+    rows = []
+    for lo, hi in zip(BINS_M[:-1], BINS_M[1:], strict=True):
+        sel = (g >= lo) & (g < hi) & np.isfinite(z)
+        rmse = float(np.sqrt(np.mean((z[sel] - g[sel]) ** 2)) * 100) if sel.any() else None
+        rows.append({"bin_m": [lo, hi], "n": int(sel.sum()), "rmse_cm": rmse})
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--captures", type=int, default=6)
+    ap.add_argument("--size", type=int, nargs=2, default=(512, 512))
+    ap.add_argument("--samples", type=int, default=16)
+    ap.add_argument("--seed", type=int, default=90000)
+    args = ap.parse_args()
+    cam = resolve_camera("r5-like", args.size)
+    pooled: dict[str, dict[str, list[np.ndarray]]] = {}
+    for i in range(args.captures):
+        seed = args.seed + i
+        cap = render_capture(Scene.random(seed, cam), cam, samples=args.samples, seed=seed)
+        for name, sparse in (("network", predict(cap)), ("geometric", geometric_sparse_depth(cap))):
+            g = sparse.gt_at(cap.depth_gt)
+            d = pooled.setdefault(name, {"z": [], "g": [], "k": []})
+            d["z"].append(sparse.z_m)
+            d["g"].append(g)
+            d["k"].append(sparse.kept)
+    out: dict[str, object] = {
+        "captures": args.captures, "size": list(args.size), "samples": args.samples,
+        "seeds": [args.seed, args.seed + args.captures - 1],
+    }  # fmt: skip
+    for name, d in pooled.items():
+        z, g, k = (np.concatenate(d[c]) for c in ("z", "g", "k"))
+        kept = depth_metrics(z, g, mask=k)
+        every = depth_metrics(z, g)
+        out[name] = {
+            "kept": {key: kept[key] for key in KEYS},
+            "all": {key: every[key] for key in KEYS},
+            "kept_fraction": float(np.mean(k)),
+            "rmse_by_depth_kept": binned_rmse(z[k], g[k]),
+        }
+    out["yardstick_0p1px_cm"] = [
+        {"z_m": z, "err_cm": float(cam.depth_error_from_disparity_error(z) * 100)}
+        for z in (0.4, 0.65, 1.0, 1.6)
+    ]
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
