@@ -28,7 +28,8 @@ def capture_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from plenodepth.simulate import Scene, render_capture
 
     cam = Camera.preset("r5-like").with_sensor(*SIZE)
-    cap = render_capture(Scene.slanted_plane(0.6, tilt_x_deg=10.0, tilt_y_deg=35.0), cam, samples=8, seed=3)
+    scene = Scene.slanted_plane(0.6, tilt_x_deg=10.0, tilt_y_deg=35.0)
+    cap = render_capture(scene, cam, samples=8, seed=3)
     folder = tmp_path_factory.mktemp("caps") / "cap"
     cap.write(folder)
     return folder

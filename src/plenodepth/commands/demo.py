@@ -27,8 +27,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
     parser.add_argument("--capture", help="use this capture folder instead of simulating one")
     parser.add_argument("--seed", type=int, default=2024, help="scene seed (default: 2024)")
-    parser.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), default=DEFAULT_SIZE,
-                        help="simulated sensor crop (default: 1024 1024; full: 2048 2048)")  # fmt: skip
+    parser.add_argument(
+        "--size", type=int, nargs=2, metavar=("W", "H"), default=DEFAULT_SIZE,
+        help="simulated sensor crop (default: 1024 1024; full sensor: 2048 2048)",
+    )  # fmt: skip
     parser.add_argument("--samples", type=int, default=16, help="rays per pixel (default: 16)")
     parser.add_argument("--sparse", default="network", choices=("network", "geometric"))
     parser.add_argument("--prior", default="auto", choices=("auto", "depth-anything", "guided"))
@@ -59,11 +61,28 @@ def run(args: argparse.Namespace) -> int:
         )
         for note in result.notes:
             print(f"note: {note}")
-        write_outputs(result, capture, tmp / "result", extra_report={"demo": vars_of(args)})
+        baseline = _baseline(capture) if args.sparse == "network" else None
+        extra = {"demo": vars_of(args), "geometric_baseline": baseline}
+        write_outputs(result, capture, tmp / "result", extra_report=extra)
     print(format_summary(result))
+    if baseline is not None:
+        print(f"{'geometric (kept)':16s} {100 * baseline['mare']:8.2f} {baseline['rmse_cm']:8.2f} "
+              f"{100 * baseline['delta1']:9.1f} {baseline['n']:9d}   <- classical baseline, "
+              "for comparison")  # fmt: skip
     print(f"total {time.perf_counter() - t0:.1f} s; files in {out}/result/ "
           "(depth_preview.png, points.ply, report.json ...)")  # fmt: skip
     return 0
+
+
+def _baseline(capture) -> dict | None:  # noqa: ANN001 - Capture
+    """The geometric baseline's sparse metrics on the same capture (needs ground truth)."""
+    if capture.depth_gt is None:
+        return None
+    from ..geometric import geometric_sparse_depth
+    from ..metrics import depth_metrics
+
+    sparse = geometric_sparse_depth(capture)
+    return depth_metrics(sparse.z_m, sparse.gt_at(capture.depth_gt), mask=sparse.kept)
 
 
 def _simulate(args: argparse.Namespace, folder: Path):  # noqa: ANN202 - Capture
