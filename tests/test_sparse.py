@@ -148,3 +148,34 @@ def test_safetensors_round_trip_and_checks(tmp_path: Path) -> None:
     (tmp_path / "m.json").unlink()
     with pytest.raises(ModelError, match="model card missing"):
         load_model(tmp_path / "m.safetensors")
+
+
+def test_shipped_weights_on_unseen_captures() -> None:
+    """The shipped model on three scenes whose seeds no training capture used.
+
+    Stated bound (see docs/results for the held-out figures): the shipped CPU model is a weak
+    baseline, so this checks that it has learned depth from the stacks at all. Pooled over the
+    textured lenses of the three scenes it must beat the best constant predictor (the training
+    set's median depth) by a clear margin and be within a factor 1.25 of the truth on more
+    than half of the points.
+    """
+    from plenodepth.metrics import depth_metrics
+    from plenodepth.simulate import Scene, render_capture
+    from plenodepth.sparse.inference import predict, resolve_model
+
+    _, card = resolve_model(None)
+    assert card["name"] == "mdn-r5-like" and card["camera"]["name"] == "r5-like"
+    cam = CAMERA.with_sensor(384, 384)
+    z, g = [], []
+    for seed in (424242, 777, 31337):
+        cap = render_capture(Scene.random(seed, cam), cam, samples=8, seed=seed)
+        sparse = predict(cap)
+        z.append(sparse.z_m[sparse.kept])
+        g.append(sparse.gt_at(cap.depth_gt)[sparse.kept])
+    zz, gg = np.concatenate(z), np.concatenate(g)
+    ours = depth_metrics(zz, gg)
+    typical = float(np.exp(card["normalisation"]["target_mean"]))
+    constant = depth_metrics(np.full_like(zz, typical), gg)
+    assert ours["n"] > 300
+    assert ours["mare"] < 0.75 * constant["mare"], (ours["mare"], constant["mare"])
+    assert ours["delta1"] > 0.5, ours["delta1"]
