@@ -161,3 +161,27 @@ def test_predict_bad_inputs_give_one_line_and_no_output(
         assert needle in err and len(err.splitlines()) == 1, err
         assert not out.exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging leftovers
+
+
+def test_demo_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "demo"
+    argv = ["demo", "--out", str(out), "--size", "160", "160", "--samples", "4", "--prior",
+            "guided"]  # fmt: skip
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "sparse (kept)" in text and "dense" in text and "geometric (kept)" in text
+    assert load_capture(out / "capture").depth_gt is not None
+    report = json.loads((out / "result" / "report.json").read_text())
+    assert report["metrics"]["dense"]["n"] > 0 and report["geometric_baseline"]["n"] >= 0
+    assert main(argv) == 2  # never overwrites without --force
+
+
+def test_predict_with_geometric_sparse(capture_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "geo"
+    argv = ["predict", str(capture_dir), "--out", str(out), "--sparse", "geometric",
+            "--prior", "guided", "--align", "ransac"]  # fmt: skip
+    assert main(argv) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["sparse_method"] == "geometric" and report["alignment"]["method"] == "ransac"
+    # On a textured slanted plane the classical baseline is accurate.
+    assert report["metrics"]["sparse_kept"]["mare"] < 0.05
