@@ -179,3 +179,23 @@ def test_shipped_weights_on_unseen_captures() -> None:
     assert ours["n"] > 300
     assert ours["mare"] < 0.75 * constant["mare"], (ours["mare"], constant["mare"])
     assert ours["delta1"] > 0.5, ours["delta1"]
+
+
+def test_distributed_training_with_torchrun(tiny_dataset: Path, tmp_path: Path) -> None:
+    """Two CPU processes (gloo) through torchrun, the way users scale training out."""
+    import os
+    import shutil
+    import subprocess
+
+    torchrun = shutil.which("torchrun")
+    if torchrun is None:
+        pytest.skip("torchrun is not on PATH")
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [torchrun, "--nproc_per_node=2", "-m", "plenodepth", "train", str(tiny_dataset),
+           "--out", str(tmp_path / "ddp"), "--epochs", "2", "--preset", "tiny",
+           "--batch-size", "8", "--device", "cpu"]  # fmt: skip
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300,
+                          cwd=tmp_path)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert (tmp_path / "ddp" / "model.safetensors").is_file()
+    assert len((tmp_path / "ddp" / "metrics.csv").read_text().splitlines()) == 3

@@ -215,7 +215,11 @@ def train(
     if distributed:
         from torch.nn.parallel import DistributedDataParallel
 
-        model = _NormalisedForward(torch.nn.SyncBatchNorm.convert_sync_batchnorm(net))
+        # SyncBatchNorm needs CUDA; on CPU (gloo) every rank keeps its own batch statistics.
+        synced = net
+        if device.type == "cuda":
+            synced = torch.nn.SyncBatchNorm.convert_sync_batchnorm(net)
+        model = _NormalisedForward(synced)
         net = model.net  # type: ignore[assignment]
         model = DistributedDataParallel(
             model.to(device), device_ids=[local] if device.type == "cuda" else None
