@@ -70,7 +70,6 @@ class RelativeDepthPrior(Protocol):
         sparse_z: NDArray[np.floating[Any]] | None = None,
     ) -> FloatImage:
         """(H, W) float32 inverse depth for an (H, W, 3) RGB image."""
-        ...
 
 
 def _rgb_float01(image: ArrayLike) -> FloatImage:
