@@ -155,7 +155,12 @@ class Camera:
 
     @property
     def micro_image_radius_px(self) -> float:
-        """Radius of the illuminated micro-image, ``R = (A / 2) B / D`` (in pixels)."""
+        """Micro-image radius ``R = (A / 2) B / D`` in pixels: where a pixel is 50 % lit.
+
+        The rim is soft, not a hard edge: a pixel's ray bundle through its microlens covers a disc
+        of radius ``(p/2)(1 + D/(v_i B))`` on the main lens, so illumination falls off over about
+        ``(p/2)(B/D + 1/v_i)/s`` pixels around ``R`` (2-5 px on the r5-like camera).
+        """
         r_mm = 0.5 * self.aperture_mm * self.sensor_distance_mm / self.mla_distance_mm
         return r_mm / self.pixel_size_mm
 
