@@ -62,7 +62,9 @@ def run(args: argparse.Namespace) -> int:
         for note in result.notes:
             print(f"note: {note}")
         baseline = _baseline(capture) if args.sparse == "network" else None
-        extra = {"demo": vars_of(args), "geometric_baseline": baseline}
+        extra = {"demo": vars_of(args), "geometric_baseline": baseline,
+                 # the capture was staged in a temporary folder; name where it ends up
+                 "capture": args.capture or str(out / "capture")}  # fmt: skip
         write_outputs(result, capture, tmp / "result", extra_report=extra)
     print(format_summary(result))
     if baseline is not None:
