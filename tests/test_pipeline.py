@@ -11,10 +11,11 @@ import pytest
 
 from plenodepth.capture import Capture, load_capture
 from plenodepth.cli import main
+from plenodepth.colour import linear_to_srgb8
 from plenodepth.dense.natural import fill_virtual_depth, psnr, render_natural
 from plenodepth.optics import Camera
 from plenodepth.outputs import depth_to_png16, ply_bytes, point_cloud, read_ply
-from plenodepth.pipeline import PipelineConfig, align_stage, sample_map, to_display
+from plenodepth.pipeline import PipelineConfig, align_stage, sample_map
 from plenodepth.sparse.checkpoint import save_model
 from plenodepth.sparse.model import MicrolensDepthNet, ModelConfig
 from plenodepth.sparse_depth import SparseDepth, depth_at
@@ -66,8 +67,8 @@ def test_natural_image_matches_simulator_with_true_depth(capture_dir: Path) -> N
     v_true = cam.virtual_depth(depth_at(cap.depth_gt, grid.centres))  # exact, every lens
     v = fill_virtual_depth(grid, v_true, np.isfinite(v_true))
     ref = cap.natural.astype(np.float64) / 255
-    good = to_display(render_natural(image, grid, cam, v)).astype(np.float64) / 255
-    wrong = to_display(render_natural(image, grid, cam, np.full_like(v, 12.0))) / 255.0
+    good = linear_to_srgb8(render_natural(image, grid, cam, v)).astype(np.float64) / 255
+    wrong = linear_to_srgb8(render_natural(image, grid, cam, np.full_like(v, 12.0))) / 255.0
     inner = (slice(24, -24), slice(24, -24))  # lenses near the crop edge lack neighbours
     p_good, p_wrong = psnr(good[inner], ref[inner]), psnr(wrong[inner], ref[inner])
     assert p_good > 22.0, p_good

@@ -105,6 +105,12 @@ def load_npy(path: str | os.PathLike[str]) -> NDArray[Any]:
         raise PlenodepthError(f"{path}: not a plain numeric .npy array ({exc})") from None
 
 
+def refuse_overwrite(out: str | os.PathLike[str], force: bool = False, hint: str = "") -> None:
+    """Raise unless ``out`` is free or ``force`` is set (checked before any long work)."""
+    if Path(out).exists() and not force:
+        raise PlenodepthError(f"{out} already exists; pass --force to overwrite it{hint}")
+
+
 @contextlib.contextmanager
 def staged_output_dir(out: str | os.PathLike[str], force: bool = False) -> Iterator[Path]:
     """Yield a temporary folder beside ``out``; on success it replaces ``out`` in one rename.
@@ -112,8 +118,7 @@ def staged_output_dir(out: str | os.PathLike[str], force: bool = False) -> Itera
     A failed run leaves no partial output, and an existing ``out`` is kept unless ``force``.
     """
     out = Path(out)
-    if out.exists() and not force:
-        raise PlenodepthError(f"{out} already exists; pass --force to overwrite it")
+    refuse_overwrite(out, force)
     if out.exists() and not out.is_dir():
         raise PlenodepthError(f"{out} exists and is not a folder")
     out.parent.mkdir(parents=True, exist_ok=True)

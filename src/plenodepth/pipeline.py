@@ -17,6 +17,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .capture import Capture
+from .colour import linear_to_srgb8
+from .device import resolve_device
 from .errors import PlenodepthError
 from .sparse_depth import SparseDepth
 
@@ -62,6 +64,8 @@ class PipelineResult:
     timings: dict[str, float]
     metrics: dict[str, Any] | None = None
     notes: list[str] = field(default_factory=list)
+    #: The demosaiced, devignetted raw every stage read (reuse it instead of demosaicing again).
+    image: NDArray[np.float32] | None = None
 
 
 @contextmanager
@@ -71,14 +75,6 @@ def _timed(timings: dict[str, float], name: str) -> Iterator[None]:
     timings[name] = round(time.perf_counter() - t, 4)
 
 
-def _device(name: str) -> str:
-    if name == "auto":
-        import torch
-
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return name
-
-
 def sample_map(image: NDArray[np.floating], xy: NDArray[np.floating]) -> NDArray[np.float32]:
     """Bilinear samples of a ``(H, W)`` map at ``(N, 2)`` pixel positions."""
     x = np.ascontiguousarray(xy[:, 0], dtype=np.float32)[None]
@@ -86,13 +82,6 @@ def sample_map(image: NDArray[np.floating], xy: NDArray[np.floating]) -> NDArray
     out = cv2.remap(np.ascontiguousarray(image, np.float32), x, y, cv2.INTER_LINEAR,
                     borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
     return out[0]
-
-
-def to_display(linear: NDArray[np.floating]) -> NDArray[np.uint8]:
-    """Linear [0, 1] RGB -> 8-bit sRGB (the encoding of the capture's natural.png)."""
-    c = np.clip(np.asarray(linear, np.float32), 0, 1)
-    srgb = np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1 / 2.4) - 0.055)
-    return np.round(255 * srgb).astype(np.uint8)
 
 
 def sparse_stage(
@@ -112,7 +101,7 @@ def sparse_stage(
 
     from .sparse.inference import check_compatible, resolve_model, sparse_from_batch
 
-    device = _device(config.device)
+    device = resolve_device(config.device)
     with _timed(timings, "load_model"):
         net, card = resolve_model(config.model, device=device)
         where = str(capture.path) if capture.path is not None else "capture"
@@ -137,7 +126,7 @@ def natural_stage(
     v[sparse.lens_index[ok]] = camera.virtual_depth(sparse.z_m[ok])
     v = fill_virtual_depth(grid, v, np.isfinite(v))
     v = np.clip(v, 1.05, 50.0)  # k(v) must stay a demagnification
-    return to_display(render_natural(image, grid, camera, v))
+    return linear_to_srgb8(render_natural(image, grid, camera, v))
 
 
 def align_stage(
@@ -201,7 +190,7 @@ def run_pipeline(capture: Capture, config: PipelineConfig | None = None) -> Pipe
     metrics = evaluate_result(capture, sparse, depth) if capture.depth_gt is not None else None
     return PipelineResult(
         sparse=sparse, natural=natural, prior=prior, prior_name=prior_model.name, depth=depth,
-        alignment=alignment, timings=timings, metrics=metrics, notes=notes,
+        alignment=alignment, timings=timings, metrics=metrics, notes=notes, image=image,
     )  # fmt: skip
 
 

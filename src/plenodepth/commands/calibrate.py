@@ -71,13 +71,13 @@ def run(args: argparse.Namespace) -> int:
 
     from ..calibration import Calibration, save_calibration
     from ..errors import CalibrationError, PlenodepthError
+    from ..io import refuse_overwrite
     from ..optics import Camera
 
     if (args.white_image is None) == (args.raytrix is None):
         raise PlenodepthError("give either a WHITE_IMAGE or --raytrix FILE.xml (exactly one)")
     out = Path(args.out)
-    if out.exists() and not args.force:
-        raise PlenodepthError(f"{out} already exists; pass --force to overwrite it")
+    refuse_overwrite(out, args.force)
     if out.exists() and out.is_dir():
         raise PlenodepthError(f"{out} is a folder; --out must name a file")
     camera = Camera.preset(args.camera) if args.camera else None

@@ -40,14 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..capture import load_capture
-    from ..errors import PlenodepthError
-    from ..io import staged_output_dir
+    from ..io import refuse_overwrite, staged_output_dir
     from ..pipeline import PipelineConfig, run_pipeline, write_outputs
     from .predict import format_summary
 
     out = Path(args.out)
-    if out.exists() and not args.force:
-        raise PlenodepthError(f"{out} already exists; pass --force to overwrite it or --out DIR")
+    refuse_overwrite(out, args.force, hint=" or choose another --out")
     t0 = time.perf_counter()
     with staged_output_dir(out, force=args.force) as tmp:
         if args.capture:
@@ -61,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         )
         for note in result.notes:
             print(f"note: {note}")
-        baseline = _baseline(capture) if args.sparse == "network" else None
+        baseline = _baseline(capture, result.image) if args.sparse == "network" else None
         extra = {"demo": vars_of(args), "geometric_baseline": baseline,
                  # the capture was staged in a temporary folder; name where it ends up
                  "capture": args.capture or str(out / "capture")}  # fmt: skip
@@ -76,14 +74,14 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _baseline(capture) -> dict | None:  # noqa: ANN001 - Capture
+def _baseline(capture, image) -> dict | None:  # noqa: ANN001 - Capture, demosaiced raw
     """The geometric baseline's sparse metrics on the same capture (needs ground truth)."""
     if capture.depth_gt is None:
         return None
     from ..geometric import geometric_sparse_depth
     from ..metrics import depth_metrics
 
-    sparse = geometric_sparse_depth(capture)
+    sparse = geometric_sparse_depth(capture, image=image)
     return depth_metrics(sparse.z_m, sparse.gt_at(capture.depth_gt), mask=sparse.kept)
 
 

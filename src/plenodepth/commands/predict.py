@@ -70,14 +70,11 @@ def load_input(args: argparse.Namespace):  # noqa: ANN201 - Capture
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..io import staged_output_dir
+    from ..io import refuse_overwrite
     from ..pipeline import PipelineConfig, run_pipeline, write_outputs
 
     out = Path(args.out)
-    if out.exists() and not args.force:
-        # Fail before the (long) run, not after it.
-        with staged_output_dir(out, force=False):
-            pass
+    refuse_overwrite(out, args.force)  # fail before the (long) run, not after it
     capture = load_input(args)
     config = PipelineConfig(
         sparse=args.sparse, model=args.model, texture_threshold=args.texture_threshold,

@@ -32,6 +32,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from plenodepth.device import resolve_device
 from plenodepth.errors import ModelError
 
 FloatImage = NDArray[np.float32]
@@ -202,7 +203,7 @@ class DepthAnythingPrior:
         if int(input_size) < 1:
             raise ValueError(f"input_size must be a positive number of pixels, got {input_size}")
         self.model_id = os.fspath(model)
-        self.device = self._pick_device(device)
+        self.device = resolve_device(device)
         self._model, processor = self._load(self.model_id, local_files_only)
         config = self._model.config
         self.multiple = self._patch_multiple(config, processor)
@@ -223,19 +224,6 @@ class DepthAnythingPrior:
         self.is_metric_inverse = bool(metric)
         #: (height, width) the network saw in the last :meth:`predict`.
         self.last_network_size: tuple[int, int] | None = None
-
-    @staticmethod
-    def _pick_device(device: str) -> str:
-        import torch
-
-        if device != "auto":
-            return device
-        if torch.cuda.is_available():
-            return "cuda"
-        mps = getattr(torch.backends, "mps", None)
-        if mps is not None and mps.is_available():
-            return "mps"
-        return "cpu"
 
     @staticmethod
     def _patch_multiple(config: Any, processor: Any) -> int:

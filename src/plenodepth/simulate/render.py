@@ -104,11 +104,12 @@ from numpy.typing import NDArray
 
 from ..calibration import Calibration
 from ..capture import Capture
+from ..colour import linear_to_srgb8
 from ..errors import PlenodepthError
 from ..grid import RING_OFFSETS, MicrolensGrid, hex_round
 from ..optics import Camera
 from .scene import Comps, Scene
-from .textures import TextureLibrary, linear_to_srgb
+from .textures import TextureLibrary
 
 # Random-stream identifiers (part of the seed key, so streams never overlap).
 _STREAM_RAW, _STREAM_NATURAL, _STREAM_NOISE, _STREAM_WHITE_NOISE, _STREAM_WHITE = 1, 2, 3, 4, 5
@@ -231,7 +232,7 @@ def jitter_pattern(k: int) -> NDArray[np.float64]:
 
 def tone_map(linear_fraction: NDArray[Any]) -> NDArray[np.uint8]:
     """Display encoding of the natural image: sRGB of the fraction of the ADC's full scale."""
-    return np.round(255.0 * linear_to_srgb(linear_fraction)).astype(np.uint8)
+    return linear_to_srgb8(linear_fraction)
 
 
 def raw_to_natural_scale(dn: NDArray[Any], sensor: SensorModel) -> NDArray[np.uint8]:

@@ -27,6 +27,7 @@ import torch
 from numpy.typing import NDArray
 from scipy import ndimage
 
+from ..colour import srgb_to_linear
 from ..errors import PlenodepthError
 from ..io import read_image
 
@@ -98,18 +99,6 @@ class TextureSpec:
 
 
 # ------------------------------------------------------------------------------ colour
-def srgb_to_linear(c: NDArray[Any]) -> NDArray[np.float32]:
-    """sRGB-encoded values in [0, 1] -> linear (IEC 61966-2-1)."""
-    c = np.asarray(c, dtype=np.float32)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
-
-
-def linear_to_srgb(c: NDArray[Any]) -> NDArray[np.float32]:
-    """Linear values in [0, 1] -> sRGB encoding (inverse of :func:`srgb_to_linear`)."""
-    c = np.clip(np.asarray(c, dtype=np.float32), 0.0, 1.0)
-    return np.where(c <= 0.0031308, c * 12.92, 1.055 * c ** (1 / 2.4) - 0.055).astype(np.float32)
-
-
 def image_to_linear(image: NDArray[Any]) -> FloatImage:
     """A stored 8/16-bit (or bool) grey/RGB image -> linear float32 RGB, reduced if very large."""
     a = np.asarray(image)

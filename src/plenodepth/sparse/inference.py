@@ -14,6 +14,7 @@ from ..capture import Capture
 from ..errors import ModelError
 from ..optics import Camera
 from ..sparse_depth import SparseDepth
+from ..stacks.dataset import unit_float
 from .checkpoint import load_model
 from .model import MicrolensDepthNet
 
@@ -74,8 +75,7 @@ def predict_stacks(
     model.eval()
     out = np.empty(len(stacks), dtype=np.float32)
     for s in range(0, len(stacks), batch_size):
-        x = torch.from_numpy(np.ascontiguousarray(stacks[s : s + batch_size])).to(device)
-        x = x.float().div_(255.0) if x.dtype == torch.uint8 else x.float()
+        x = torch.from_numpy(unit_float(stacks[s : s + batch_size])).to(device)
         out[s : s + len(x)] = model.centre_depth(x).float().cpu().numpy()
     return out
 

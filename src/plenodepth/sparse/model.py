@@ -242,10 +242,11 @@ def flops_per_stack(model: MicrolensDepthNet) -> int:
 
 def describe(model: MicrolensDepthNet) -> dict[str, Any]:
     """Parameters and FLOPs per stack, for the model card and the README."""
+    flops = flops_per_stack(model)
     return {
         "parameters": count_parameters(model),
-        "flops_per_stack": flops_per_stack(model),
-        "mflops_per_stack": round(flops_per_stack(model) / 1e6, 2),
+        "flops_per_stack": flops,
+        "mflops_per_stack": round(flops / 1e6, 2),
         "config": model.config.to_dict(),
     }
 

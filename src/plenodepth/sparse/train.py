@@ -26,8 +26,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..device import resolve_device
 from ..errors import PlenodepthError
+from ..metrics import METRIC_KEYS, depth_metrics
+from ..stacks.dataset import gather_batch
 from .checkpoint import load_checkpoint, save_checkpoint, save_model
+from .inference import predict_stacks
 from .losses import LossName, masked_loss
 from .model import MicrolensDepthNet, ModelConfig, init_output_bias, to_target_space
 
@@ -50,14 +54,6 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
 
 
-def pick_device(name: str = "auto") -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise PlenodepthError(f"--device {name}: no CUDA device is available here; use cpu")
-    return torch.device(name)
-
-
 def _dist_info() -> tuple[int, int, int]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -78,17 +74,11 @@ def target_stats(centre_depth: np.ndarray, space: str) -> tuple[float, float]:
 def _batch(
     arrays: dict[str, np.ndarray], idx: np.ndarray, device: torch.device
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    idx = np.sort(idx)  # sorted fancy indexing reads memmaps sequentially
-    stacks = arrays["stacks"][idx]
-    if stacks.dtype == np.uint8:
-        # numpy's single-threaded conversion beats torch's threaded one at this size.
-        stacks = stacks.astype(np.float32) * np.float32(1.0 / 255.0)
-    x = torch.from_numpy(np.ascontiguousarray(stacks, dtype=np.float32)).to(device)
-    y = torch.from_numpy(np.ascontiguousarray(arrays["target"][idx])).to(device).float()
-    m = torch.from_numpy(np.ascontiguousarray(arrays["mask"][idx])).to(device).bool()
+    """Stacks, targets and a mask of the pixels with usable ground truth."""
+    b = gather_batch(arrays, idx, device)
+    y, m = b["target"].float(), b["mask"].bool()
     m &= torch.isfinite(y) & (y > 0)
-    y = torch.where(m, y, torch.ones_like(y))
-    return x, y, m
+    return b["stack"], torch.where(m, y, torch.ones_like(y)), m
 
 
 def _augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
@@ -128,34 +118,16 @@ class _NormalisedForward(torch.nn.Module):
         return self.net.forward_normalised(x)
 
 
-@torch.inference_mode()
 def evaluate_arrays(
     model: MicrolensDepthNet,
     arrays: dict[str, np.ndarray],
     device: torch.device,
     batch_size: int = 1024,
 ) -> dict[str, float]:
-    """Centre-pixel metrics on a split: MARE, RMSE [cm], delta1, and the counts."""
-    model.eval()
-    n = len(arrays["stacks"])
-    preds = []
-    for s in range(0, n, batch_size):
-        idx = np.arange(s, min(n, s + batch_size))
-        x, _, _ = _batch(arrays, idx, device)
-        preds.append(model.centre_depth(x).float().cpu().numpy())
-    pred = np.concatenate(preds) if preds else np.zeros(0, np.float32)
-    gt = np.asarray(arrays["centre_depth"], dtype=np.float64)
-    ok = np.isfinite(gt) & (gt > 0)
-    p, g = pred[ok].astype(np.float64), gt[ok]
-    if len(g) == 0:
-        return {"n": 0, "mare": math.nan, "rmse_cm": math.nan, "delta1": math.nan}
-    ratio = np.maximum(p / g, g / p)
-    return {
-        "n": int(len(g)),
-        "mare": float(np.mean(np.abs(p - g) / g)),
-        "rmse_cm": float(np.sqrt(np.mean((p - g) ** 2)) * 100),
-        "delta1": float(np.mean(ratio < 1.25)),
-    }
+    """The paper's metrics of the centre-pixel depth on a split (plus the point count)."""
+    pred = predict_stacks(model, arrays["stacks"], batch_size=batch_size, device=str(device))
+    m = depth_metrics(pred, np.asarray(arrays["centre_depth"]))
+    return {key: m[key] for key in ("n", *METRIC_KEYS)}
 
 
 def train(
@@ -179,7 +151,7 @@ def train(
     out = Path(out_dir)
     world, rank, local = _dist_info()
     distributed = world > 1
-    device = pick_device(config.device)
+    device = torch.device(resolve_device(config.device))
     if distributed:
         import torch.distributed as dist
 
@@ -204,6 +176,7 @@ def train(
             f"{dataset}: dataset has rings={info.get('rings')} but the model expects "
             f"rings={config.model.rings}; rebuild with --rings {config.model.rings}"
         )
+    camera = training_camera(info)  # read once: the card is rewritten at every better epoch
     mean, std = target_stats(train_arr["centre_depth"], config.model.depth_space)
     cfg = replace(config, model=replace(config.model, target_mean=mean, target_std=std))
 
@@ -275,7 +248,8 @@ def train(
         history.append(row)
         if val["mare"] < best["mare"]:
             best = {"mare": val["mare"], "epoch": epoch + 1, **val}
-            save_model(net, out / "model.safetensors", _card(cfg, info, dataset, command, best))
+            card = _card(cfg, info, camera, dataset, command, best)
+            save_model(net, out / "model.safetensors", card)
         _write_metrics(out, history)
         save_checkpoint(ckpt_path, net, opt, {"epoch": epoch, "best": best, "history": history,
                                                "config": _config_dict(cfg)})  # fmt: skip
@@ -322,10 +296,15 @@ def training_camera(info: dict[str, Any]) -> dict[str, Any] | None:
 
 
 def _card(
-    cfg: TrainConfig, info: dict[str, Any], dataset: Any, command: str, best: dict[str, Any]
+    cfg: TrainConfig,
+    info: dict[str, Any],
+    camera: dict[str, Any] | None,
+    dataset: Any,
+    command: str,
+    best: dict[str, Any],
 ) -> dict[str, Any]:
     return {
-        "camera": training_camera(info),
+        "camera": camera,
         "rings": cfg.model.rings,
         "size": cfg.model.size,
         "normalisation": {
@@ -339,7 +318,7 @@ def _card(
             "dataset_info": {k: info[k] for k in info if k not in ("captures",)},
             "command": command,
             "config": _config_dict(cfg),
-            "device": str(pick_device(cfg.device)),
+            "device": resolve_device(cfg.device),
             "torch": torch.__version__,
         },
         "test_metrics": best,

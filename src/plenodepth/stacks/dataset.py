@@ -342,10 +342,13 @@ def _item_seed(seed: int, epoch: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, epoch, index]).generate_state(1, np.uint64)[0] >> 1)
 
 
-def _unit_float(stacks: NDArray[np.uint8]) -> NDArray[np.float32]:
-    """uint8 stacks -> float32 in [0, 1]. In numpy: torch's intra-op threads cost far more than
-    the work on small batches (30 ms vs 1 ms for 128 stacks on a busy 2-core machine)."""
-    out = np.array(stacks, dtype=np.float32)  # always a copy: the maps are read-only
+def unit_float(stacks: NDArray[Any]) -> NDArray[np.float32]:
+    """Stacks as float32 in [0, 1]: uint8 is scaled (always a copy, so read-only maps are fine),
+    float input passes through. In numpy: torch's intra-op threads cost far more than the work
+    on small batches (30 ms vs 1 ms for 128 stacks on a busy 2-core machine)."""
+    if stacks.dtype != np.uint8:
+        return np.ascontiguousarray(stacks, dtype=np.float32)
+    out = np.array(stacks, dtype=np.float32)
     out /= np.float32(255.0)
     return out
 
@@ -370,7 +373,7 @@ def gather_batch(
         return torch.from_numpy(np.ascontiguousarray(arrays[name][sorted_idx][back]))
 
     batch = {
-        "stack": torch.from_numpy(_unit_float(arrays["stacks"][sorted_idx][back])).to(device),
+        "stack": torch.from_numpy(unit_float(arrays["stacks"][sorted_idx][back])).to(device),
         "target": get("target").to(device),
         "mask": get("mask").to(device),
         "centre_depth": get("centre_depth").to(device),
@@ -430,7 +433,7 @@ class StackDataset(torch.utils.data.Dataset):
             raise IndexError(f"index {index} out of range for {self._n} stacks")
         index = index % self._n
         a = self.arrays
-        stack = torch.from_numpy(_unit_float(a["stacks"][index]))
+        stack = torch.from_numpy(unit_float(a["stacks"][index]))
         if self.augment:
             g = torch.Generator().manual_seed(_item_seed(self.seed, self.epoch, index))
             stack = augment_stacks(stack[None], g, self.augmentation)[0]
