@@ -9,6 +9,9 @@ A capture folder holds one shot of a focused plenoptic camera::
     white.png           optional white (flat-field) image, same layout as raw.png
     natural.png         optional (H, W, 3) uint8 RGB total-focus image in the natural frame
     depth_gt.npy        optional (H, W) float32 metres, NaN where unknown, in the natural frame
+                        (exact, from the simulator, or a user's own reference depth)
+    depth_stereo.npy    optional (H, W) float32 metres, NaN where invalid, in the natural frame:
+                        ground truth from a calibrated stereo pair (``plenodepth stereo-gt``)
     raw_depth_gt.npy    optional (H, W) float32 metres: the depth each raw pixel's chief ray sees
     raw_rgb.png         optional (H, W, 3) uint16 pre-mosaic sensor image (simulator only; used to
                         measure demosaicing)
@@ -59,10 +62,15 @@ WHITE = "white.png"
 NATURAL = "natural.png"
 DEPTH_GT = "depth_gt.npy"
 RAW_DEPTH_GT = "raw_depth_gt.npy"
+DEPTH_STEREO = "depth_stereo.npy"
 RAW_RGB = "raw_rgb.png"
 SCENE = "scene.json"
 
 BAYER_PATTERNS = ("RGGB", "BGGR", "GRBG", "GBRG")
+
+#: Ground-truth sources a capture can carry: the exact (simulated or user-given) depth and the
+#: stereo-derived depth. ``stacks build``, ``train`` and ``evaluate`` take ``--gt`` from these.
+GT_SOURCES = ("exact", "stereo")
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,6 +83,7 @@ class Capture:
     natural: NDArray[np.uint8] | None = None
     depth_gt: NDArray[np.float32] | None = None
     raw_depth_gt: NDArray[np.float32] | None = None
+    depth_stereo: NDArray[np.float32] | None = None
     raw_rgb: NDArray[np.uint16] | None = None
     scene: dict[str, Any] | None = None
     bit_depth: int = 12
@@ -168,7 +177,11 @@ class Capture:
                 f"{self._where(RAW_RGB)}: expected ({h}, {w}, 3) uint16, got "
                 f"{self.raw_rgb.shape} {self.raw_rgb.dtype}"
             )
-        for name, arr in ((DEPTH_GT, self.depth_gt), (RAW_DEPTH_GT, self.raw_depth_gt)):
+        for name, arr in (
+            (DEPTH_GT, self.depth_gt),
+            (RAW_DEPTH_GT, self.raw_depth_gt),
+            (DEPTH_STEREO, self.depth_stereo),
+        ):
             if arr is None:
                 continue
             if arr.shape != (h, w) or arr.dtype != np.float32:
@@ -185,6 +198,7 @@ class Capture:
             (NATURAL, self.natural),
             (DEPTH_GT, self.depth_gt),
             (RAW_DEPTH_GT, self.raw_depth_gt),
+            (DEPTH_STEREO, self.depth_stereo),
             (RAW_RGB, self.raw_rgb),
             (SCENE, self.scene),
         )
@@ -223,6 +237,8 @@ class Capture:
                 atomic_save_npy(tmp / DEPTH_GT, self.depth_gt)
             if self.raw_depth_gt is not None:
                 atomic_save_npy(tmp / RAW_DEPTH_GT, self.raw_depth_gt)
+            if self.depth_stereo is not None:
+                atomic_save_npy(tmp / DEPTH_STEREO, self.depth_stereo)
             if self.scene is not None:
                 atomic_write_json(tmp / SCENE, self.scene)
             atomic_write_json(tmp / META, self.meta_dict())
@@ -300,6 +316,7 @@ def load_capture(path: str | os.PathLike[str]) -> Capture:
         natural=_optional_image(folder, NATURAL),
         depth_gt=_optional_npy(folder, DEPTH_GT),
         raw_depth_gt=_optional_npy(folder, RAW_DEPTH_GT),
+        depth_stereo=_optional_npy(folder, DEPTH_STEREO),
         raw_rgb=_optional_image(folder, RAW_RGB),
         scene=_read_json(scene_path) if scene_path.is_file() else None,
         bit_depth=bit_depth,
@@ -318,3 +335,23 @@ def find_captures(root: str | os.PathLike[str]) -> list[Path]:
     if not found:
         raise CaptureError(f"{root}: no capture folders (sub-folders holding {RAW}) found")
     return found
+
+
+def ground_truth(capture: Capture, source: str = "exact") -> NDArray[np.float32]:
+    """The capture's ground-truth depth (natural frame, metres, NaN invalid) from ``source``.
+
+    ``"exact"`` is ``depth_gt.npy``; ``"stereo"`` is ``depth_stereo.npy``. A missing source is a
+    :class:`CaptureError` that says how to make it.
+    """
+    if source not in GT_SOURCES:
+        raise CaptureError(f"unknown ground-truth source {source!r}; use one of {GT_SOURCES}")
+    depth = capture.depth_gt if source == "exact" else capture.depth_stereo
+    if depth is None:
+        name = DEPTH_GT if source == "exact" else DEPTH_STEREO
+        hint = (
+            "run `plenodepth stereo-gt` on the capture first"
+            if source == "stereo"
+            else "simulated captures carry it; for real captures use --gt stereo"
+        )
+        raise CaptureError(f"{capture._where(name)}: missing ({source} ground truth); {hint}")
+    return depth
