@@ -165,3 +165,33 @@ def test_whole_r12_sensor() -> None:
     # 176 x 152 micro-images on the published R12-A calibration.
     assert abs(g.n_lenses - 176 * 152) / (176 * 152) < 0.01
     assert g.stack_inside(23, 2).sum() > 0.9 * g.n_lenses
+
+
+@pytest.mark.parametrize("orientation", ["rows", "columns"])
+@pytest.mark.parametrize("rings", [1, 2])
+def test_stack_mirror_matches_stacks_of_the_mirrored_image(orientation: str, rings: int) -> None:
+    from plenodepth.stacks import flower_stacks
+
+    w = h = 192
+    grid = MicrolensGrid(image_size=(w, h), pitch_px=23.5, reference_px=((w - 1) / 2, (h - 1) / 2),
+                         orientation=orientation)  # fmt: skip
+    mirror = grid.stack_mirror(rings)
+    assert mirror is not None
+    axis, source = mirror
+    image = np.random.default_rng(3).random((h, w, 3)).astype(np.float32)
+    stacks, idx = flower_stacks(image, grid, rings, 23, "bilinear")
+    flipped, fidx = flower_stacks(np.flip(image, axis=axis).copy(), grid, rings, 23, "bilinear")
+    # The lens that sees the mirrored position, and its own type: the mirror keeps types.
+    xy = grid.centres[idx].copy()
+    xy[:, 1 - axis] = (h if axis == 0 else w) - 1 - xy[:, 1 - axis]
+    mirrored_lens = grid.nearest_lens(xy)
+    assert np.array_equal(grid.types[mirrored_lens], grid.types[idx])
+    row = {int(j): k for k, j in enumerate(fidx)}
+    assert all(int(j) in row for j in mirrored_lens)
+    k = len(source)
+    ours = stacks.reshape(len(idx), k, 3, 23, 23)[:, source]
+    ours = np.flip(ours, axis=-2 if axis == 0 else -1)
+    theirs = flipped.reshape(len(fidx), k, 3, 23, 23)[[row[int(j)] for j in mirrored_lens]]
+    np.testing.assert_allclose(ours, theirs, atol=1e-5)
+    # A rotated lattice has no pixel-exact mirror.
+    assert grid.replace(rotation_rad=0.01).stack_mirror(rings) is None

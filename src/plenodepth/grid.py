@@ -337,6 +337,31 @@ class MicrolensGrid:
         cols += [self.neighbours(r) for r in range(1, rings + 1)]
         return np.concatenate(cols, axis=1)
 
+    def stack_mirror(self, rings: int = 1) -> tuple[int, NDArray[np.intp]] | None:
+        """An image-axis mirror that maps every flower stack onto a valid flower stack.
+
+        Returns ``(axis, source)``: flipping each member crop along image ``axis`` (0 = rows,
+        i.e. y -> -y; 1 = columns, x -> -x) and taking member ``source[j]`` as member ``j``
+        gives the stack the same lattice would record of the mirrored scene, with every lens
+        type in place (the mirror keeps ``(a0 - a1) mod 3`` of each member's offset, so focus
+        cues stay consistent). It exists for an axis-aligned lattice ("rows": the y mirror,
+        "columns": the x mirror) and is ``None`` for a rotated one, where no pixel-exact mirror
+        exists. Used as an exact data augmentation in training.
+        """
+        offsets = np.concatenate(
+            [np.zeros((1, 2), dtype=np.int64)] + [RING_OFFSETS[r] for r in range(1, rings + 1)]
+        )
+        dirs = offsets @ self.basis
+        rel_type = (offsets[:, 0] - offsets[:, 1]) % 3
+        for axis in (0, 1):
+            flip = np.array([1.0, -1.0]) if axis == 0 else np.array([-1.0, 1.0])
+            dist = np.linalg.norm((dirs * flip)[:, None, :] - dirs[None, :, :], axis=2)
+            source = np.argmin(dist, axis=1)
+            exact = np.all(dist[np.arange(len(dirs)), source] < 1e-6 * self.pitch_px)
+            if exact and np.array_equal(rel_type[source], rel_type):
+                return axis, source.astype(np.intp)
+        return None
+
     # ----------------------------------------------------------------- masks
     def crop_inside(self, size: int) -> NDArray[np.bool_]:
         """Lenses whose ``size`` x ``size`` crop centred on the micro-image centre lies wholly

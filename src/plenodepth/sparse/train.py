@@ -49,6 +49,9 @@ class TrainConfig:
     # normalised output space (log depth by default), which weighs near and far alike.
     loss_space: str = "model"
     augment: bool = True
+    # Exact lattice mirror (MicrolensGrid.stack_mirror) on half of each batch: doubles the
+    # geometric variety at no cost; off automatically when the training lattice is rotated.
+    mirror: bool = True
     device: str = "auto"
     max_batches_per_epoch: int | None = None
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -89,6 +92,24 @@ def _augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     colour = colour.repeat(1, x.shape[1] // 3, 1, 1)
     noise = 0.01 * torch.rand(n, 1, 1, 1, generator=gen) * torch.randn(x.shape, generator=gen)
     return (x * (gain * colour).to(x.device) + noise.to(x.device)).clamp_(0, 1)
+
+
+def _mirror(
+    x: torch.Tensor,
+    y: torch.Tensor,
+    m: torch.Tensor,
+    mirror: tuple[int, np.ndarray],
+    gen: torch.Generator,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Mirror a random half of the batch: flip every crop and reorder the members."""
+    axis, source = mirror
+    dim = -2 if axis == 0 else -1
+    sel = (torch.rand(x.shape[0], generator=gen) < 0.5).to(x.device)
+    n, c, s, _ = x.shape
+    xm = x.view(n, c // 3, 3, s, s)[:, torch.as_tensor(source)].flip(dim).reshape(n, c, s, s)
+    pick = sel[:, None, None, None]
+    flipped = (torch.where(pick, xm, x), torch.where(pick, y.flip(dim), y))
+    return (*flipped, torch.where(pick, m.flip(dim), m))
 
 
 def _loss(
@@ -177,6 +198,7 @@ def train(
             f"rings={config.model.rings}; rebuild with --rings {config.model.rings}"
         )
     camera = training_camera(info)  # read once: the card is rewritten at every better epoch
+    mirror = training_mirror(info, config.model.rings) if config.mirror else None
     mean, std = target_stats(train_arr["centre_depth"], config.model.depth_space)
     cfg = replace(config, model=replace(config.model, target_mean=mean, target_std=std))
 
@@ -228,6 +250,8 @@ def train(
             x, y, m = _batch(train_arr, idx, device)
             if cfg.augment:
                 x = _augment(x, gen)
+            if mirror is not None:
+                x, y, m = _mirror(x, y, m, mirror, gen)
             loss = _loss(model, net, x, y, m, cfg)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -274,6 +298,27 @@ def _config_dict(cfg: TrainConfig) -> dict[str, Any]:
     d = asdict(cfg)
     d["model"] = cfg.model.to_dict()
     return d
+
+
+def training_mirror(info: dict[str, Any], rings: int) -> tuple[int, np.ndarray] | None:
+    """The stack mirror shared by every training capture's lattice, or None if any lacks one."""
+    from ..calibration import load_calibration
+    from ..errors import CalibrationError
+
+    found: set[tuple[int, tuple[int, ...]]] = set()
+    for cap in info.get("captures", []):
+        try:
+            grid = load_calibration(Path(cap["path"]) / "calibration.json").grid
+        except (CalibrationError, KeyError):
+            return None  # lattice unknown: never guess a mirror
+        mirror = grid.stack_mirror(rings)
+        if mirror is None:
+            return None
+        found.add((mirror[0], tuple(int(i) for i in mirror[1])))
+    if len(found) != 1:
+        return None
+    axis, source = found.pop()
+    return axis, np.asarray(source, dtype=np.intp)
 
 
 def training_camera(info: dict[str, Any]) -> dict[str, Any] | None:
