@@ -199,3 +199,16 @@ def test_distributed_training_with_torchrun(tiny_dataset: Path, tmp_path: Path) 
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert (tmp_path / "ddp" / "model.safetensors").is_file()
     assert len((tmp_path / "ddp" / "metrics.csv").read_text().splitlines()) == 3
+
+
+def test_cosine_schedule_is_a_function_of_the_epoch() -> None:
+    from plenodepth.sparse.train import TrainConfig, epoch_lr
+
+    cfg = TrainConfig(epochs=10, lr=1e-3, lr_schedule="cosine")
+    lrs = [epoch_lr(cfg, e) for e in range(10)]
+    assert lrs[0] == pytest.approx(1e-3)
+    assert lrs[5] == pytest.approx(0.5e-3)
+    assert all(a > b for a, b in zip(lrs, lrs[1:]))
+    assert epoch_lr(TrainConfig(lr=2e-3), 7) == 2e-3
+    with pytest.raises(Exception, match="unknown lr schedule"):
+        epoch_lr(TrainConfig(lr_schedule="step"), 0)

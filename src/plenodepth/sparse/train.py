@@ -52,9 +52,21 @@ class TrainConfig:
     # Exact lattice mirror (MicrolensGrid.stack_mirror) on half of each batch: doubles the
     # geometric variety at no cost; off automatically when the training lattice is rotated.
     mirror: bool = True
+    # "constant" is the paper's Adam at ``lr``; "cosine" decays it per epoch to 0 over
+    # ``epochs``, which on short CPU schedules converges further (see docs/results).
+    lr_schedule: str = "constant"
     device: str = "auto"
     max_batches_per_epoch: int | None = None
     model: ModelConfig = field(default_factory=ModelConfig)
+
+
+def epoch_lr(cfg: TrainConfig, epoch: int) -> float:
+    """Learning rate of epoch ``epoch`` (0-based) under ``cfg.lr_schedule``."""
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
+    if cfg.lr_schedule == "cosine":
+        return 0.5 * cfg.lr * (1.0 + math.cos(math.pi * epoch / max(cfg.epochs, 1)))
+    raise PlenodepthError(f"unknown lr schedule {cfg.lr_schedule!r}; use constant or cosine")
 
 
 def _dist_info() -> tuple[int, int, int]:
@@ -233,6 +245,8 @@ def train(
     if cfg.max_batches_per_epoch:
         n_batches = min(n_batches, cfg.max_batches_per_epoch)
     for epoch in range(start_epoch, cfg.epochs):
+        for group in opt.param_groups:  # a function of the epoch alone, so resume is exact
+            group["lr"] = epoch_lr(cfg, epoch)
         net.train()
         rng = np.random.default_rng([cfg.seed, epoch])
         perm = rng.permutation(n_train)
