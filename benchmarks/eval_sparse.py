@@ -4,7 +4,8 @@ Renders ``--captures`` r5-like scenes with seeds never used for training (``--se
 90000 + i), runs both sparse methods, and prints ONE JSON line with pooled metrics over the
 texture-filtered lenses (and over all lenses), plus RMSE binned by ground-truth depth next to the
 camera's 0.1 px disparity yardstick. Usage:
-``python benchmarks/eval_sparse.py [--captures 6] [--size 512 512] [--samples 16]``.
+``python benchmarks/eval_sparse.py [--captures 6] [--size 512 512] [--samples 16] [--model M]``
+(``--model``: a ``model.safetensors`` to score instead of the shipped weights).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from plenodepth.geometric import geometric_sparse_depth
 from plenodepth.metrics import depth_metrics
 from plenodepth.simulate import Scene, render_capture
 from plenodepth.simulate.dataset import resolve_camera
-from plenodepth.sparse.inference import predict
+from plenodepth.sparse.inference import predict, resolve_model
 
 BINS_M = (0.3, 0.5, 0.8, 1.2, 2.0)
 KEYS = ("n", "mare", "rmse_cm", "delta1", "bpr")
@@ -39,13 +40,16 @@ def main() -> None:
     ap.add_argument("--size", type=int, nargs=2, default=(512, 512))
     ap.add_argument("--samples", type=int, default=16)
     ap.add_argument("--seed", type=int, default=90000)
+    ap.add_argument("--model", default=None, help="model.safetensors (default: shipped)")
     args = ap.parse_args()
     cam = resolve_camera("r5-like", args.size)
+    model = resolve_model(args.model)
     pooled: dict[str, dict[str, list[np.ndarray]]] = {}
     for i in range(args.captures):
         seed = args.seed + i
         cap = render_capture(Scene.random(seed, cam), cam, samples=args.samples, seed=seed)
-        for name, sparse in (("network", predict(cap)), ("geometric", geometric_sparse_depth(cap))):
+        methods = (("network", predict(cap, model)), ("geometric", geometric_sparse_depth(cap)))
+        for name, sparse in methods:
             g = sparse.gt_at(cap.depth_gt)
             d = pooled.setdefault(name, {"z": [], "g": [], "k": []})
             d["z"].append(sparse.z_m)
@@ -53,7 +57,7 @@ def main() -> None:
             d["k"].append(sparse.kept)
     out: dict[str, object] = {
         "captures": args.captures, "size": list(args.size), "samples": args.samples,
-        "seeds": [args.seed, args.seed + args.captures - 1],
+        "seeds": [args.seed, args.seed + args.captures - 1], "model": args.model or "shipped",
     }  # fmt: skip
     for name, d in pooled.items():
         z, g, k = (np.concatenate(d[c]) for c in ("z", "g", "k"))
