@@ -22,6 +22,8 @@ COMMANDS: tuple[tuple[str, str], ...] = (
     ("stacks", "plenodepth.commands.stacks"),
     ("train", "plenodepth.commands.train"),
     ("predict", "plenodepth.commands.predict"),
+    ("evaluate", "plenodepth.commands.evaluate"),
+    ("benchmark", "plenodepth.commands.benchmark"),
 )
 
 

@@ -43,8 +43,10 @@ __all__ = [
     "METRIC_KEYS",
     "AggregateMetrics",
     "aggregate_metrics",
+    "column_header",
     "depth_metrics",
     "format_table",
+    "format_value",
 ]
 
 DEFAULT_BPR_THRESHOLD = 0.05
@@ -268,13 +270,32 @@ _COLUMNS: dict[str, tuple[str, float, int]] = {
 }
 
 
-def format_table(rows: Mapping[str, Mapping[str, float]], keys: Sequence[str] = METRIC_KEYS) -> str:
+def column_header(key: str) -> str:
+    """The table header of a metric key (with its unit)."""
+    return _COLUMNS.get(key, (key, 1.0, 4))[0]
+
+
+def format_value(key: str, value: float) -> str:
+    """A metric value as the tables print it (MARE/deltas/coverage in %, ``n/a`` for NaN)."""
+    _, scale, decimals = _COLUMNS.get(key, (key, 1.0, 4))
+    v = round(float(value) * scale, decimals)
+    return f"{v:.{decimals}f}" if math.isfinite(v) else "n/a"
+
+
+def format_table(
+    rows: Mapping[str, Mapping[str, float]],
+    keys: Sequence[str] = METRIC_KEYS,
+    marks: Mapping[str, Mapping[str, str]] | None = None,
+) -> str:
     """Render ``{method: metrics}`` as a Markdown table with the best value per column in bold.
 
     MARE, deltas and coverage are shown in %, BPR as a fraction with 4 decimals. Bests are
     judged on the printed (rounded) values, so ties are all bold; a column is only marked when
     at least two methods have a finite value, and NaN/missing values print as ``n/a``.
+    ``marks[method][key]`` is appended to that cell (e.g. a marker that the method loses to a
+    baseline there).
     """
+    marks = marks or {}
     names = list(rows)
     header = ["Method"] + [_COLUMNS.get(k, (k, 1.0, 4))[0] for k in keys]
     cells: list[list[str]] = [[name.replace("|", r"\|")] for name in names]
@@ -289,12 +310,13 @@ def format_table(rows: Mapping[str, Mapping[str, float]], keys: Sequence[str] = 
         best: float | None = None
         if key in LOWER_IS_BETTER and len(finite) >= 2:
             best = min(finite) if LOWER_IS_BETTER[key] else max(finite)
-        for row, v in zip(cells, shown, strict=True):
+        for name, row, v in zip(names, cells, shown, strict=True):
             if not math.isfinite(v):
                 row.append("n/a")
                 continue
             text = f"{v:.{decimals}f}"
-            row.append(f"**{text}**" if best is not None and v == best else text)
+            text = f"**{text}**" if best is not None and v == best else text
+            row.append(text + marks.get(name, {}).get(key, ""))
 
     lines = [
         "| " + " | ".join(header) + " |",
