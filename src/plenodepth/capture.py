@@ -12,6 +12,9 @@ A capture folder holds one shot of a focused plenoptic camera::
                         (exact, from the simulator, or a user's own reference depth)
     depth_stereo.npy    optional (H, W) float32 metres, NaN where invalid, in the natural frame:
                         ground truth from a calibrated stereo pair (``plenodepth stereo-gt``)
+    stereo_rgb.png      optional (H, W, 3) uint8 colour of the stereo points in the natural frame
+    stereo/             optional stereo pair: left.png, right.png, calibration.json|yaml
+                        (``plenodepth.stereo``)
     raw_depth_gt.npy    optional (H, W) float32 metres: the depth each raw pixel's chief ray sees
     raw_rgb.png         optional (H, W, 3) uint16 pre-mosaic sensor image (simulator only; used to
                         measure demosaicing)
@@ -63,6 +66,7 @@ NATURAL = "natural.png"
 DEPTH_GT = "depth_gt.npy"
 RAW_DEPTH_GT = "raw_depth_gt.npy"
 DEPTH_STEREO = "depth_stereo.npy"
+STEREO_RGB = "stereo_rgb.png"
 RAW_RGB = "raw_rgb.png"
 SCENE = "scene.json"
 

@@ -19,6 +19,7 @@ COMMANDS: tuple[tuple[str, str], ...] = (
     ("demo", "plenodepth.commands.demo"),
     ("calibrate", "plenodepth.commands.calibrate"),
     ("simulate", "plenodepth.commands.simulate"),
+    ("stereo-gt", "plenodepth.commands.stereo_gt"),
     ("stacks", "plenodepth.commands.stacks"),
     ("train", "plenodepth.commands.train"),
     ("predict", "plenodepth.commands.predict"),

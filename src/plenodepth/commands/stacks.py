@@ -8,10 +8,11 @@ HELP = "build flower-stack training sets from capture folders"
 DESCRIPTION = """\
 plenodepth stacks build CAPTURES_DIR --out DATASET
     Demosaic every capture under CAPTURES_DIR (folders holding raw.png, calibration.json and
-    depth_gt.npy), cut a flower stack (centre micro-image plus 1 or 2 rings of neighbours, S x S
-    crops around the micro-image centres) for every lens whose whole stack lies on the sensor,
-    and write uint8 stacks with their depth targets as memory-mappable .npy files. Captures are
-    split image-wise into train and test (deterministic in --split-seed).
+    depth_gt.npy, or depth_stereo.npy with --gt stereo), cut a flower stack (centre micro-image
+    plus 1 or 2 rings of neighbours, S x S crops around the micro-image centres) for every lens
+    whose whole stack lies on the sensor, and write uint8 stacks with their depth targets as
+    memory-mappable .npy files. Captures are split image-wise into train and test
+    (deterministic in --split-seed).
 
 plenodepth stacks info DATASET
     Summarise a built set.
@@ -33,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="demosaicing method (default auto: guided when a white image exists)")
     b.add_argument("--sampling", default="bilinear", choices=("bilinear", "nearest"),
                    help="sub-pixel crop centres: bilinear resampling (default) or snapping")
+    b.add_argument("--gt", default="exact", choices=("exact", "stereo"),
+                   help="target depth: exact (depth_gt.npy, default) or stereo "
+                        "(depth_stereo.npy from `plenodepth stereo-gt`)")
     b.add_argument("--force", action="store_true", help="replace an existing DATASET")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
     i = sub.add_parser("info", help="summarise a built training set")
@@ -61,6 +65,7 @@ def _build(args: argparse.Namespace) -> int:
         test_fraction=args.test_fraction,
         demosaic_method=args.demosaic,
         sampling=args.sampling,
+        gt=args.gt,
     )
     out = build_dataset(
         args.captures,
@@ -75,7 +80,8 @@ def _build(args: argparse.Namespace) -> int:
     print(
         f"wrote {out}: {s['train']['count']} train stacks from {len(s['train']['captures'])} "
         f"captures, {s['test']['count']} test stacks from {len(s['test']['captures'])}; "
-        f"{meta['channels']} channels of {meta['size']}x{meta['size']} px"
+        f"{meta['channels']} channels of {meta['size']}x{meta['size']} px, "
+        f"{meta['ground_truth']} ground truth"
     )
     return 0
 
@@ -86,7 +92,7 @@ def _canonical_command(args: argparse.Namespace) -> list[str]:
         "plenodepth", "stacks", "build", args.captures, "--out", args.out,
         "--rings", str(args.rings), "--size", str(args.size),
         "--split-seed", str(args.split_seed), "--test-fraction", repr(args.test_fraction),
-        "--demosaic", args.demosaic, "--sampling", args.sampling,
+        "--demosaic", args.demosaic, "--sampling", args.sampling, "--gt", args.gt,
     ]  # fmt: skip
 
 
@@ -95,7 +101,8 @@ def _info(args: argparse.Namespace) -> int:
 
     meta = load_dataset_info(args.dataset)
     print(f"{args.dataset}: rings {meta['rings']}, size {meta['size']}, {meta['channels']} "
-          f"channels, sampling {meta['sampling']}, camera {meta['camera']}")
+          f"channels, sampling {meta['sampling']}, camera {meta['camera']}, "
+          f"{meta.get('ground_truth', 'exact')} ground truth")
     for split, entry in meta["splits"].items():
         names = [meta["captures"][i]["name"] for i in entry["captures"]]
         print(f"  {split}: {entry['count']} stacks from {len(names)} captures: "

@@ -51,6 +51,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1 ...")
     parser.add_argument("--max-batches", type=int, default=None, help="cap batches per epoch")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    parser.add_argument(
+        "--gt", default=None, choices=("exact", "stereo"),
+        help="ground truth the dataset must have been built with (default: whatever it has); "
+             "recorded in the model card",
+    )  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -66,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = TrainConfig(
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
         loss=args.loss, augment=not args.no_augment, device=args.device,
-        max_batches_per_epoch=args.max_batches, model=model,
+        max_batches_per_epoch=args.max_batches, model=model, gt=args.gt,
         mirror=not args.no_mirror, lr_schedule=args.lr_schedule,
     )  # fmt: skip
     command = "plenodepth " + " ".join(shlex.quote(a) for a in sys.argv[1:])

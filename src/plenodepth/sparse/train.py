@@ -57,6 +57,8 @@ class TrainConfig:
     lr_schedule: str = "constant"
     device: str = "auto"
     max_batches_per_epoch: int | None = None
+    # Ground truth the dataset must have been built with ("exact" | "stereo"); None: any.
+    gt: str | None = None
     model: ModelConfig = field(default_factory=ModelConfig)
 
 
@@ -209,6 +211,15 @@ def train(
             f"{dataset}: dataset has rings={info.get('rings')} but the model expects "
             f"rings={config.model.rings}; rebuild with --rings {config.model.rings}"
         )
+    # Sets built before --gt existed used the exact depth.
+    source = str(info.get("ground_truth", "exact"))
+    if config.gt is not None and config.gt != source:
+        raise PlenodepthError(
+            f"{dataset}: the set was built with {source} ground truth but --gt {config.gt} was "
+            f"asked for; rebuild it with `plenodepth stacks build --gt {config.gt}` or pass "
+            f"--gt {source}"
+        )
+    config = replace(config, gt=source)
     camera = training_camera(info)  # read once: the card is rewritten at every better epoch
     mirror = training_mirror(info, config.model.rings) if config.mirror else None
     mean, std = target_stats(train_arr["centre_depth"], config.model.depth_space)
@@ -374,6 +385,7 @@ def _card(
         },
         "training": {
             "dataset": str(dataset),
+            "ground_truth": cfg.gt,
             "dataset_info": {k: info[k] for k in info if k not in ("captures",)},
             "command": command,
             "config": _config_dict(cfg),

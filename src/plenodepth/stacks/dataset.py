@@ -2,7 +2,8 @@
 
 Layout (one folder, written atomically)::
 
-    DATASET/dataset.json          version, rings, size, camera, captures per split, counts, command
+    DATASET/dataset.json          version, rings, size, camera, ground_truth ("exact" | "stereo"),
+                                  captures per split, counts, command
     DATASET/<split>/stacks.npy    (N, 3K, S, S) uint8   flower stacks (value / 255 = [0, 1] image)
     DATASET/<split>/target.npy    (N, 1, S, S)  float32 depth target in metres, 0 where unknown
     DATASET/<split>/mask.npy      (N, 1, S, S)  bool    target known
@@ -37,7 +38,15 @@ from numpy.typing import NDArray
 
 from .. import __version__
 from ..calibration import load_calibration
-from ..capture import CALIBRATION, DEPTH_GT, find_captures, load_capture
+from ..capture import (
+    CALIBRATION,
+    DEPTH_GT,
+    DEPTH_STEREO,
+    GT_SOURCES,
+    find_captures,
+    ground_truth,
+    load_capture,
+)
 from ..errors import PlenodepthError
 from ..io import atomic_write_json, staged_output_dir
 from .crops import (
@@ -105,8 +114,11 @@ class BuildConfig:
     test_fraction: float = 0.2
     demosaic_method: DemosaicMethod = "auto"
     sampling: Sampling = DEFAULT_SAMPLING
+    gt: str = "exact"  # target depth: "exact" (depth_gt.npy) or "stereo" (depth_stereo.npy)
 
     def __post_init__(self) -> None:
+        if self.gt not in GT_SOURCES:
+            raise PlenodepthError(f"--gt must be one of {', '.join(GT_SOURCES)}, got {self.gt!r}")
         if self.rings not in (0, 1, 2):
             raise PlenodepthError(f"--rings must be 0, 1 or 2, got {self.rings}")
         if self.size < 3 or self.size % 2 == 0:
@@ -123,10 +135,13 @@ def _scan(paths: Sequence[Path], config: BuildConfig) -> tuple[list[int], list[s
     """Stack count and camera name of every capture, from the calibration alone (cheap)."""
     counts: list[int] = []
     cameras: list[str | None] = []
+    name = DEPTH_GT if config.gt == "exact" else DEPTH_STEREO
     for p in paths:
-        if not (p / DEPTH_GT).is_file():
+        if not (p / name).is_file():
+            hint = " (run `plenodepth stereo-gt` on it first)" if config.gt == "stereo" else ""
             raise PlenodepthError(
-                f"{p}: no {DEPTH_GT}; a training set needs ground-truth depth for every capture"
+                f"{p}: no {name}; a training set with --gt {config.gt} needs it for every "
+                f"capture{hint}"
             )
         calib = load_calibration(p / CALIBRATION)
         counts.append(len(stack_lenses(calib.grid, config.rings, config.size)))
@@ -199,6 +214,7 @@ def build_dataset(
             "channels": config.channels,
             "sampling": config.sampling,
             "demosaic": config.demosaic_method,
+            "ground_truth": config.gt,
             "camera": names[0] if len(names) == 1 else (names or None),
             "split": {"seed": config.split_seed, "test_fraction": config.test_fraction},
             "captures": [
@@ -232,10 +248,13 @@ def _write_capture(
     )
     if len(batch) != count:  # the calibration changed between scan and load
         raise PlenodepthError(f"{path}: expected {count} stacks, got {len(batch)}")
-    if capture.depth_gt is None:  # _scan checked the file; guard against a racing edit
-        raise PlenodepthError(f"{path}: no {DEPTH_GT}")
+    # Both sources live in the natural frame on the sensor's pixel grid, so the stereo target is
+    # built exactly like the exact one: the depth map cropped around each micro-image centre (the
+    # centre pixel sees the lens's chief ray). Stereo holes (occlusions, no texture) become
+    # mask = False pixels and NaN centre depths, which the masked loss and metrics skip.
+    depth = ground_truth(capture, config.gt)  # _scan checked the file; this names it if it went
     target, mask, centre = stack_targets(
-        capture.depth_gt, capture.grid, batch.lens_index, config.size, config.sampling
+        depth, capture.grid, batch.lens_index, config.size, config.sampling
     )
     sl = slice(offset, offset + count)
     arrays["stacks"][sl] = batch.stacks
