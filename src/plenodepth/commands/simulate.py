@@ -29,6 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples", type=int, default=16,
                         help="rays per raw pixel (default 16)")
     parser.add_argument("--textures", metavar="DIR", help="folder of extra texture images")
+    parser.add_argument("--layout", default="random", choices=("random", "planes"),
+                        help="scene family: random objects (default) or textured planes over "
+                             "the whole depth range (training data)")  # fmt: skip
     parser.add_argument("--stereo", action="store_true",
                         help="also render a stereo pair into each folder's stereo/")
     parser.add_argument("--shard", metavar="I/N", help="render only the I-th of N blocks")
@@ -54,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
         samples=args.samples,
         textures_dir=args.textures,
         stereo=args.stereo,
+        layout=args.layout,
         shard=shard,
         force=args.force,
     )

@@ -57,6 +57,10 @@ STEREO_FORMAT = "plenodepth-stereo"
 _STREAM_STEREO = 11
 
 
+#: Scene families :func:`simulate_dataset` can draw from.
+SCENE_LAYOUTS = ("random", "planes")
+
+
 def scene_seed(seed: int, index: int) -> int:
     """Deterministic 31-bit seed of scene ``index`` in a dataset with ``seed``."""
     state = np.random.SeedSequence([int(seed), int(index), 0x5EED]).generate_state(1, np.uint32)
@@ -246,14 +250,21 @@ def simulate_dataset(
     progress: bool = True,
     sensor: SensorModel | None = None,
     config: RenderConfig | None = None,
+    layout: str = "random",
 ) -> list[Path]:
     """Render scenes ``shard_indices(n_scenes, shard)`` into ``out_dir/scene_0000`` ...
+
+    ``layout`` is ``"random"`` (:meth:`Scene.random`, the evaluation distribution) or
+    ``"planes"`` (:meth:`Scene.planes`, textured planes over the whole depth range, for
+    training).
 
     Returns the written folders. Existing folders are refused (before any rendering) unless
     ``force``. ``size`` renders a centred sensor crop with the same optics.
     """
     if n_scenes < 1:
         raise PlenodepthError(f"--scenes must be at least 1, got {n_scenes}")
+    if layout not in SCENE_LAYOUTS:
+        raise PlenodepthError(f"unknown scene layout {layout!r}; use one of {SCENE_LAYOUTS}")
     cam = resolve_camera(camera, size)
     calib = Calibration.for_camera(cam)
     library = TextureLibrary.from_folder(textures_dir)
@@ -272,7 +283,7 @@ def simulate_dataset(
                disable=not progress)
     for i, folder in bar:
         s = scene_seed(seed, i)
-        scene = Scene.random(s, cam, library)
+        scene = (Scene.planes if layout == "planes" else Scene.random)(s, cam, library)
         capture = render_capture(scene, cam, calib, samples, s, sensor=sensor, config=config,
                                  textures=library)
         info = dict(capture.scene or {})

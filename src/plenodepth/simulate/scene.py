@@ -389,6 +389,22 @@ class Scene:
             name=f"random seed={seed}",
         )
 
+    @classmethod
+    def planes(
+        cls,
+        seed: int,
+        camera: Camera,
+        textures: TextureLibrary | None = None,
+    ) -> Scene:
+        """A training-friendly scene: a textured back plane anywhere in 0.3-2 m and up to two
+        textured rectangles in front of it, never weak textures (see :func:`sample_planes`)."""
+        return sample_planes(
+            np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed), 2]))),
+            camera,
+            textures or TextureLibrary(),
+            name=f"planes seed={seed}",
+        )
+
     # ---------------------------------------------------------------- intersection
     def intersect(
         self, o: Comps, d: Comps, active: Sequence[bool] | None = None
@@ -551,3 +567,50 @@ def sample_scene(
             prims.append(Sphere((cx, cy, z_c), size, tex))
     light = (float(rng.uniform(-0.6, 0.6)), float(rng.uniform(-0.6, 0.6)), -1.0)
     return Scene(tuple(prims), ambient=float(rng.uniform(0.35, 0.65)), light_dir=light, name=name)
+
+
+def sample_planes(
+    rng: np.random.Generator,
+    camera: Camera,
+    textures: TextureLibrary,
+    name: str = "planes",
+) -> Scene:
+    """See :meth:`Scene.planes`.
+
+    Random scenes put their closing wall at 1.1-2 m and leave the near range to a few objects,
+    so most lenses see far, often weakly textured surfaces. This layout spreads textured
+    surfaces uniformly in inverse depth over the whole 0.3-2 m range (the FlyingThings idea for
+    stereo): dense, clean parallax at every depth, with a few occluding edges.
+    """
+    f = camera.natural_focal_px
+    tan_x = 0.5 * camera.width_px / f
+    tan_y = 0.5 * camera.height_px / f
+    z_far = WALL_Z_RANGE_M[1]
+    z_back = _inverse_uniform(rng, Z_NEAR_M * 1.15, z_far)
+    # Tilt keeps the unbounded back plane inside the range over the view.
+    tilt_max = math.atan(0.5 / max(math.hypot(tan_x, tan_y), 1e-6))
+    tilt = min(math.radians(float(rng.uniform(0.0, 35.0))), 0.5 * tilt_max)
+    axis_angle = float(rng.uniform(0, 2 * np.pi))
+    r_back = rotation_matrix((math.cos(axis_angle), math.sin(axis_angle), 0.0), tilt)
+    prims: list[Primitive] = [
+        Rectangle((0.0, 0.0, z_back), r_back[:, 0], r_back[:, 1], None,
+                  _random_texture(rng, textures, z_back, f, 0.0))
+    ]  # fmt: skip
+    z_front_max = 0.9 * z_back * (1.0 - math.tan(tilt) * math.hypot(tan_x, tan_y))
+    for _ in range(int(rng.integers(0, 3))):
+        if z_front_max <= Z_NEAR_M * 1.05:
+            break
+        z = _inverse_uniform(rng, Z_NEAR_M, z_front_max)
+        half = float(rng.uniform(0.2, 0.6)) * min(tan_x, tan_y) * z
+        cx = float(rng.uniform(-1.0, 1.0)) * tan_x * z
+        cy = float(rng.uniform(-1.0, 1.0)) * tan_y * z
+        ang = float(rng.uniform(0, 2 * np.pi))
+        tilt_o = math.radians(float(rng.uniform(0.0, 40.0)))
+        rot = rotation_matrix((math.cos(ang), math.sin(ang), 0.0), tilt_o) @ rotation_matrix(
+            (0, 0, 1), float(rng.uniform(-np.pi, np.pi))
+        )
+        half_wh = (half * float(rng.uniform(0.6, 1.4)), half * float(rng.uniform(0.6, 1.4)))
+        prims.append(Rectangle((cx, cy, z), rot[:, 0], rot[:, 1], half_wh,
+                               _random_texture(rng, textures, z, f, 0.0)))  # fmt: skip
+    light = (float(rng.uniform(-0.6, 0.6)), float(rng.uniform(-0.6, 0.6)), -1.0)
+    return Scene(tuple(prims), ambient=float(rng.uniform(0.45, 0.75)), light_dir=light, name=name)
