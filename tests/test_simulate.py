@@ -490,3 +490,22 @@ def test_stereo_pair_matches_its_calibration(tmp_path: Path) -> None:
                            progress=False)
     files = sorted(p.name for p in (out[0] / "stereo").iterdir())
     assert files == ["calibration.json", "left.png", "right.png"]
+
+
+def test_planes_layout_spreads_textured_surfaces_over_the_range() -> None:
+    from plenodepth.simulate.dataset import resolve_camera
+    from plenodepth.simulate.render import depth_ground_truth
+
+    cam = resolve_camera("r5-like", (48, 48))
+    scenes = [Scene.planes(seed, cam) for seed in range(40)]
+    assert Scene.planes(3, cam).to_dict() == scenes[3].to_dict()  # seeded
+    assert all(not p.texture.weak for s in scenes for p in s.primitives)
+    medians = []
+    for s in scenes[:20]:
+        z = depth_ground_truth(s, cam)
+        assert np.isfinite(z).all() and z.min() >= 0.3 - 1e-6 and z.max() <= 2.0 + 1e-6
+        medians.append(float(np.median(z)))
+    # Uniform in inverse depth over the range: both halves of 1/z are populated.
+    inv = 1.0 / np.asarray(medians)
+    mid = 0.5 * (1 / 0.3 + 1 / 2.0)
+    assert (inv > mid).sum() >= 4 and (inv < mid).sum() >= 4
