@@ -124,6 +124,25 @@ def test_resume_equals_uninterrupted(tiny_dataset: Path, tmp_path: Path) -> None
         train(tiny_dataset, tmp_path / "full", _cfg(epochs=3), progress=False)
 
 
+def test_fine_tune_starts_from_the_init_model(tiny_dataset: Path, tmp_path: Path) -> None:
+    train(tiny_dataset, tmp_path / "base", _cfg(epochs=1), progress=False)
+    base, base_card = load_model(tmp_path / "base" / "model.safetensors")
+    # lr = 0: Adam leaves every weight where the init put it (BN running stats still move).
+    card = train(tiny_dataset, tmp_path / "ft", _cfg(epochs=1, lr=0.0,
+                 init=str(tmp_path / "base" / "model.safetensors")), progress=False)  # fmt: skip
+    tuned, _ = load_model(tmp_path / "ft" / "model.safetensors")
+    assert tuned.config == base.config  # architecture and depth normalisation kept
+    for (k, a), b in zip(base.state_dict().items(), tuned.state_dict().values(), strict=True):
+        if "running" not in k and "num_batches" not in k:
+            assert torch.equal(a, b), k
+    assert card["training"]["config"]["init"].endswith("model.safetensors")
+    ring2 = MicrolensDepthNet(ModelConfig.preset("tiny", rings=2))
+    save_model(ring2, tmp_path / "r2.safetensors", {"camera": CAMERA.to_dict(), "rings": 2})
+    with pytest.raises(PlenodepthError, match="rings"):
+        train(tiny_dataset, tmp_path / "bad",
+              _cfg(epochs=1, init=str(tmp_path / "r2.safetensors")), progress=False)  # fmt: skip
+
+
 def test_safetensors_round_trip_and_checks(tmp_path: Path) -> None:
     net = MicrolensDepthNet(ModelConfig.preset("tiny", target_mean=0.1, target_std=0.5)).eval()
     card = {"camera": CAMERA.to_dict(), "rings": 1, "name": "t"}
@@ -208,7 +227,7 @@ def test_cosine_schedule_is_a_function_of_the_epoch() -> None:
     lrs = [epoch_lr(cfg, e) for e in range(10)]
     assert lrs[0] == pytest.approx(1e-3)
     assert lrs[5] == pytest.approx(0.5e-3)
-    assert all(a > b for a, b in zip(lrs, lrs[1:]))
+    assert all(np.diff(lrs) < 0)
     assert epoch_lr(TrainConfig(lr=2e-3), 7) == 2e-3
     with pytest.raises(Exception, match="unknown lr schedule"):
         epoch_lr(TrainConfig(lr_schedule="step"), 0)

@@ -44,6 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument("--rings", type=int, default=None, help="default: the dataset's rings")
     parser.add_argument("--no-augment", action="store_true", help="disable photometric jitter")
+    parser.add_argument("--init", metavar="MODEL",
+                        help="fine-tune from this model.safetensors (keeps its architecture)")
     parser.add_argument("--no-mirror", action="store_true",
                         help="disable the exact lattice-mirror augmentation")  # fmt: skip
     parser.add_argument("--lr-schedule", default="constant", choices=("constant", "cosine"),
@@ -72,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
         loss=args.loss, augment=not args.no_augment, device=args.device,
         max_batches_per_epoch=args.max_batches, model=model, gt=args.gt,
-        mirror=not args.no_mirror, lr_schedule=args.lr_schedule,
+        mirror=not args.no_mirror, lr_schedule=args.lr_schedule, init=args.init,
     )  # fmt: skip
     command = "plenodepth " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     card = train(args.dataset, args.out, cfg, resume=args.resume, command=command)

@@ -30,7 +30,7 @@ from ..device import resolve_device
 from ..errors import PlenodepthError
 from ..metrics import METRIC_KEYS, depth_metrics
 from ..stacks.dataset import gather_batch
-from .checkpoint import load_checkpoint, save_checkpoint, save_model
+from .checkpoint import load_checkpoint, load_model, save_checkpoint, save_model
 from .inference import predict_stacks
 from .losses import LossName, masked_loss
 from .model import MicrolensDepthNet, ModelConfig, init_output_bias, to_target_space
@@ -55,6 +55,8 @@ class TrainConfig:
     # "constant" is the paper's Adam at ``lr``; "cosine" decays it per epoch to 0 over
     # ``epochs``, which on short CPU schedules converges further (see docs/results).
     lr_schedule: str = "constant"
+    # Fine-tune from this model.safetensors: its architecture and depth normalisation are kept.
+    init: str | None = None
     device: str = "auto"
     max_batches_per_epoch: int | None = None
     # Ground truth the dataset must have been built with ("exact" | "stereo"); None: any.
@@ -222,12 +224,25 @@ def train(
     config = replace(config, gt=source)
     camera = training_camera(info)  # read once: the card is rewritten at every better epoch
     mirror = training_mirror(info, config.model.rings) if config.mirror else None
-    mean, std = target_stats(train_arr["centre_depth"], config.model.depth_space)
-    cfg = replace(config, model=replace(config.model, target_mean=mean, target_std=std))
+    init_state = None
+    if config.init:
+        init_net, _ = load_model(config.init)
+        if init_net.config.rings != info.get("rings"):
+            raise PlenodepthError(
+                f"{config.init}: model reads rings={init_net.config.rings} but {dataset} has "
+                f"rings={info.get('rings')}"
+            )
+        cfg = replace(config, model=init_net.config)
+        init_state = init_net.state_dict()
+    else:
+        mean, std = target_stats(train_arr["centre_depth"], config.model.depth_space)
+        cfg = replace(config, model=replace(config.model, target_mean=mean, target_std=std))
 
     torch.manual_seed(cfg.seed)
     net = MicrolensDepthNet(cfg.model)
     init_output_bias(net)
+    if init_state is not None:
+        net.load_state_dict(init_state)
     net.to(device)
     model: torch.nn.Module = _NormalisedForward(net)
     if distributed:
