@@ -18,6 +18,7 @@ from .errors import PlenodepthError
 COMMANDS: tuple[tuple[str, str], ...] = (
     ("demo", "plenodepth.commands.demo"),
     ("calibrate", "plenodepth.commands.calibrate"),
+    ("import", "plenodepth.commands.import_capture"),
     ("simulate", "plenodepth.commands.simulate"),
     ("stereo-gt", "plenodepth.commands.stereo_gt"),
     ("stacks", "plenodepth.commands.stacks"),
