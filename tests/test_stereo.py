@@ -78,8 +78,8 @@ def result(pair: dict):
 
 def test_stereo_depth_agrees_with_exact_depth(result, pair: dict) -> None:
     m = compare_depth(result.depth, pair["gt"])
-    # Measured: 80.3 % valid, 99.63 % within 1 %, 99.67 % within 5 %, median 0.16 %. The holes are the occlusion
-    # bands beside and below the box and the image rims.
+    # Measured: 79.8 % valid, 99.67 % within 1 %, 99.70 % within 5 %, median 0.16 %. The holes
+    # are the occlusion bands beside and below the box and the image rims.
     assert m["valid_share"] >= 0.75
     assert m["within_0.01"] >= 0.985
     assert m["within_0.05"] >= 0.99
@@ -117,12 +117,12 @@ def test_occluded_regions_are_invalid(result, pair: dict) -> None:
     assert hidden.mean() > 0.05  # the scene really has occlusions to test
     valid = np.isfinite(result.depth)
     # Points either stereo camera cannot see cannot be matched: they must be NaN. The band edges
-    # may take a neighbour's splat footprint, so look 2 px inside the bands (measured: 0.85 % of
-    # those pixels valid, 1.9 % without the left-right and uniqueness checks; 2.8 % of the whole
-    # bands; 93 % valid where both cameras see).
+    # may take a neighbour's splat footprint, so look 2 px inside the bands (measured: 0.37 % of
+    # those pixels valid, 1.0 % without the left-right and uniqueness checks; 1.7 % of the whole
+    # bands; 92.5 % valid where both cameras see).
     core = cv2.erode(hidden.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     assert core.mean() > 0.05
-    assert valid[core].mean() <= 0.015
+    assert valid[core].mean() <= 0.008
     assert valid[~hidden].mean() >= 0.88
 
 

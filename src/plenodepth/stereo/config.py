@@ -30,6 +30,7 @@ class StereoConfig:
     lr_max_diff_px: float = 1.0  # left-right consistency, in matching-scale pixels
     speckle_window_px: int = 100  # connected blobs smaller than this (area, px) are removed
     speckle_range_px: float = 1.0  # disparity step that separates blobs
+    hole_occluder_px: int = 32  # unmatched holes up to this radius occlude what lies behind
     edge_gap_px: int = 8  # vertical gaps at depth edges up to this long get the nearer side
     min_gradient: float = 1.5  # mean |grad| of the 8-bit grey image in the block, DN/px
     rectify_alpha: float = 0.0  # cv2.stereoRectify: 0 keeps only valid pixels

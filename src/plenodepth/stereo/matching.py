@@ -271,7 +271,33 @@ def match(
         disp_l, fill_l = close_edge_gaps(disp_l, config.edge_gap_px, config.speckle_range_px)
         disp_r, fill_r = close_edge_gaps(disp_r, config.edge_gap_px, config.speckle_range_px)
         occ = [occ[0] | fill_l, occ[1] | fill_r]
+    if config.hole_occluder_px > 0:
+        disp_l, fill_l = fill_holes_as_occluders(disp_l, inside_l, config.hole_occluder_px)
+        disp_r, fill_r = fill_holes_as_occluders(disp_r, inside_r, config.hole_occluder_px)
+        occ = [occ[0] | fill_l, occ[1] | fill_r]
     return Disparities(disp_l, disp_r, lr, rr, d_min, n_disp, occ[0], occ[1])
+
+
+def fill_holes_as_occluders(
+    disp: NDArray[np.float32], inside: NDArray[np.bool_], radius: int
+) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+    """Grow the surrounding (nearest-surface) disparity up to ``radius`` px into unmatched holes.
+
+    A hole inside a weakly textured surface hides whatever lies behind it from the plenoptic
+    view too; without points there, background the stereo cameras see past the surface's edge
+    would splat through it. The filled pixels only occlude (they never give depth).
+    """
+    hole = ~np.isfinite(disp) & inside
+    cur = np.where(np.isfinite(disp), disp, np.float32(-1.0))
+    kernel = np.ones((3, 3), np.uint8)
+    for _ in range(radius):
+        grown = cv2.dilate(cur, kernel)
+        todo = hole & (cur < 0) & (grown >= 0)
+        if not todo.any():
+            break
+        cur = np.where(todo, grown, cur)
+    filled = hole & (cur >= 0)
+    return np.where(filled, cur, disp), filled
 
 
 def close_edge_gaps(
@@ -344,8 +370,8 @@ def triangulate(
         x = (xs - rect.cx1) * z / f
         cam, r_rect = calib.left, rect.r1
     else:
-        # The right rectified camera sits at +baseline in the common rectified frame, with the
-        # same axes; its own (unrectified) frame is reached through r2.
+        # Coordinates in the right camera's own rectified frame (same axes as the left one,
+        # origin at the right camera); r2 and the right pose take them to the plenoptic frame.
         x = (xs - rect.cx2) * z / f
         cam, r_rect = calib.right, rect.r2
     y = (ys - rect.cy) * z / f

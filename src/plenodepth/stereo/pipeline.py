@@ -130,22 +130,32 @@ def seen_free(
     w, h = camera.sensor_px
     f = camera.natural_focal_px
     cx, cy = camera.principal_point_px
-    ys, xs = np.mgrid[0:h, 0:w]
+    # Projections are smooth in the pixel position: project a coarse grid (every ~16 px, ends
+    # included) exactly, with distortion, and interpolate (cv2.projectPoints on every pixel of a
+    # 2048 x 2048 frame takes seconds).
+    nx, ny = max(2, w // 16 + 1), max(2, h // 16 + 1)
+    gx, gy = np.meshgrid(np.linspace(0, w - 1, nx), np.linspace(0, h - 1, ny))
     z = config.min_depth_m
-    near = np.stack([(xs - cx) * z / f, (ys - cy) * z / f, np.full(xs.shape, z)], -1)
+    near = np.stack([(gx - cx) * z / f, (gy - cy) * z / f, np.full(gx.shape, z)], -1)
     near = near.reshape(-1, 1, 3).astype(np.float64)
-    ok = np.ones(w * h, bool)
+    map_x = np.broadcast_to((np.arange(w, dtype=np.float32) * ((nx - 1) / max(w - 1, 1)))[None],
+                            (h, w))
+    map_y = np.broadcast_to((np.arange(h, dtype=np.float32) * ((ny - 1) / max(h - 1, 1)))[:, None],
+                            (h, w))
+    map_x, map_y = np.ascontiguousarray(map_x), np.ascontiguousarray(map_y)
+    ok = np.ones((h, w), bool)
     m = config.block_size
     for cam in (calibration.left, calibration.right):
         rvec, _ = cv2.Rodrigues(cam.R)
         uv, _ = cv2.projectPoints(near, rvec, cam.t.reshape(3, 1), cam.K,
                                   cam.distortion.reshape(1, -1))
-        uv = uv.reshape(-1, 2)
         zc = near.reshape(-1, 3) @ cam.R[2] + cam.t[2]
+        coarse = np.dstack([uv.reshape(ny, nx, 2), zc.reshape(ny, nx, 1)]).astype(np.float32)
+        fine = cv2.remap(coarse, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         cw, ch = cam.size
-        ok &= (zc > 0) & (uv[:, 0] >= m) & (uv[:, 0] <= cw - 1 - m)
-        ok &= (uv[:, 1] >= m) & (uv[:, 1] <= ch - 1 - m)
-    return ok.reshape(h, w)
+        ok &= (fine[..., 2] > 0) & (fine[..., 0] >= m) & (fine[..., 0] <= cw - 1 - m)
+        ok &= (fine[..., 1] >= m) & (fine[..., 1] <= ch - 1 - m)
+    return ok
 
 
 def compare_depth(
