@@ -172,11 +172,11 @@ def test_safetensors_round_trip_and_checks(tmp_path: Path) -> None:
 def test_shipped_weights_on_unseen_captures() -> None:
     """The shipped model on three scenes whose seeds no training capture used.
 
-    Stated bound (see docs/results for the held-out figures): the shipped CPU model is a weak
-    baseline, so this checks that it has learned depth from the stacks at all. Pooled over the
-    textured lenses of the three scenes it must beat the best constant predictor (the training
-    set's median depth) by a clear margin and be within a factor 1.25 of the truth on more
-    than half of the points.
+    Stated bound (see docs/results for the held-out figures): the shipped CPU model is far from
+    the paper's accuracy, so this checks what it does reach. Pooled over the textured lenses of
+    the three scenes (measured: MARE 15.6 %, delta1 80.5 %, 0.32x the constant predictor's MARE)
+    it must halve the error of the best constant predictor (the training set's median depth),
+    stay under 22 % MARE and be within a factor 1.25 of the truth on more than 70 % of points.
     """
     from plenodepth.metrics import depth_metrics
     from plenodepth.simulate import Scene, render_capture
@@ -196,8 +196,9 @@ def test_shipped_weights_on_unseen_captures() -> None:
     typical = float(np.exp(card["normalisation"]["target_mean"]))
     constant = depth_metrics(np.full_like(zz, typical), gg)
     assert ours["n"] > 300
-    assert ours["mare"] < 0.75 * constant["mare"], (ours["mare"], constant["mare"])
-    assert ours["delta1"] > 0.5, ours["delta1"]
+    assert ours["mare"] < 0.5 * constant["mare"], (ours["mare"], constant["mare"])
+    assert ours["mare"] < 0.22, ours["mare"]
+    assert ours["delta1"] > 0.7, ours["delta1"]
 
 
 def test_distributed_training_with_torchrun(tiny_dataset: Path, tmp_path: Path) -> None:
