@@ -44,6 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument("--rings", type=int, default=None, help="default: the dataset's rings")
     parser.add_argument("--no-augment", action="store_true", help="disable photometric jitter")
+    parser.add_argument("--front-end", default="none", choices=("none", "sweep"),
+                        help="sweep: add a fixed plane-sweep cost volume to the input "
+                             "(beyond the paper; default none)")  # fmt: skip
     parser.add_argument("--init", metavar="MODEL",
                         help="fine-tune from this model.safetensors (keeps its architecture)")
     parser.add_argument("--no-mirror", action="store_true",
@@ -68,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     rings = args.rings if args.rings is not None else int(read_dataset_info(args.dataset)["rings"])
     model = ModelConfig.preset(
         args.preset, rings=rings, depth_space=args.depth_space,
-        parallel_encoders=args.parallel_encoders,
+        parallel_encoders=args.parallel_encoders, front_end=args.front_end,
     )  # fmt: skip
     cfg = TrainConfig(
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,

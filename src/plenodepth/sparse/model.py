@@ -45,6 +45,12 @@ class ModelConfig:
     # Normalisation of the target in depth_space (set from the training data).
     target_mean: float = 0.0
     target_std: float = 1.0
+    # "sweep" prepends a fixed plane-sweep cost volume (plenodepth.sparse.sweep_features; beyond
+    # the paper). Its geometry comes from the training lattice and optics (set by the trainer).
+    front_end: Literal["none", "sweep"] = "none"
+    sweep_hypotheses: int = 24
+    sweep_offsets_px: tuple[tuple[float, float], ...] = ()
+    sweep_factors: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if self.rings not in (0, 1, 2):
@@ -54,6 +60,14 @@ class ModelConfig:
             raise ValueError(f"only 23 px flower stacks are supported, got {self.size}")
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
         object.__setattr__(self, "mlp_hidden", tuple(int(w) for w in self.mlp_hidden))
+        object.__setattr__(
+            self, "sweep_offsets_px", tuple((float(a), float(b)) for a, b in self.sweep_offsets_px)
+        )
+        object.__setattr__(self, "sweep_factors", tuple(float(f) for f in self.sweep_factors))
+        if self.front_end not in ("none", "sweep"):
+            raise ValueError(f"front_end must be none or sweep, got {self.front_end!r}")
+        if self.front_end == "sweep" and (self.rings == 0 or self.parallel_encoders != "none"):
+            raise ValueError("the sweep front end needs rings >= 1 and a single encoder")
 
     @property
     def n_members(self) -> int:
@@ -61,7 +75,13 @@ class ModelConfig:
 
     @property
     def in_channels(self) -> int:
+        """Channels of the input stack (3 per member)."""
         return 3 * self.n_members
+
+    @property
+    def encoder_channels(self) -> int:
+        """Channels the encoder reads: the stack, plus the cost volume with a sweep front end."""
+        return self.in_channels + (self.sweep_hypotheses if self.front_end == "sweep" else 0)
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> ModelConfig:
@@ -79,6 +99,8 @@ class ModelConfig:
         d = asdict(self)
         d["widths"] = list(self.widths)
         d["mlp_hidden"] = list(self.mlp_hidden)
+        d["sweep_offsets_px"] = [list(o) for o in self.sweep_offsets_px]
+        d["sweep_factors"] = list(self.sweep_factors)
         return d
 
     @classmethod
@@ -86,6 +108,8 @@ class ModelConfig:
         d = dict(d)
         d["widths"] = tuple(d["widths"])
         d["mlp_hidden"] = tuple(d["mlp_hidden"])
+        d["sweep_offsets_px"] = tuple(tuple(o) for o in d.get("sweep_offsets_px", ()))
+        d["sweep_factors"] = tuple(d.get("sweep_factors", ()))
         return cls(**d)
 
 
@@ -131,8 +155,17 @@ class MicrolensDepthNet(nn.Module):
         sizes = _spatial_sizes(config.size)  # [23, 12, 12, 6, 6, 3]
         self.bottom = sizes[-1]
         members = config.n_members
+        self.sweep: nn.Module | None = None
+        if config.front_end == "sweep":
+            from .sweep_features import SweepFrontEnd
+
+            if len(config.sweep_factors) != config.sweep_hypotheses or len(
+                config.sweep_offsets_px
+            ) != members - 1:
+                raise ValueError("sweep front end without its geometry; train it with plenodepth")
+            self.sweep = SweepFrontEnd(config.sweep_offsets_px, config.sweep_factors, config.size)
         if config.parallel_encoders == "none":
-            self.encoder = _encoder(config.in_channels, w)
+            self.encoder = _encoder(config.encoder_channels, w)
             enc_channels = w[-1]
         else:
             # Narrower per-member encoders so the ablation has a comparable budget.
@@ -161,6 +194,8 @@ class MicrolensDepthNet(nn.Module):
         self.decoder = nn.Sequential(*layers)
 
     def _encode(self, x: torch.Tensor) -> torch.Tensor:
+        if self.sweep is not None:
+            x = torch.cat([x, self.sweep(x)], dim=1)
         if self.config.parallel_encoders == "none":
             return self.encoder(x)
         crops = x.unflatten(1, (self.config.n_members, 3))

@@ -237,6 +237,8 @@ def train(
     else:
         mean, std = target_stats(train_arr["centre_depth"], config.model.depth_space)
         cfg = replace(config, model=replace(config.model, target_mean=mean, target_std=std))
+        if cfg.model.front_end == "sweep" and not cfg.model.sweep_factors:
+            cfg = replace(cfg, model=_with_sweep_geometry(cfg.model, info, dataset))
 
     torch.manual_seed(cfg.seed)
     net = MicrolensDepthNet(cfg.model)
@@ -338,6 +340,35 @@ def _config_dict(cfg: TrainConfig) -> dict[str, Any]:
     d = asdict(cfg)
     d["model"] = cfg.model.to_dict()
     return d
+
+
+def _with_sweep_geometry(model: ModelConfig, info: dict[str, Any], dataset: Any) -> ModelConfig:
+    """Fill a sweep front end's member offsets and hypotheses from the training lattice."""
+    from ..calibration import load_calibration
+    from ..errors import CalibrationError
+    from .sweep_features import member_offsets_match, sweep_geometry
+
+    geometry = None
+    for cap in info.get("captures", []):
+        try:
+            calib = load_calibration(Path(cap["path"]) / "calibration.json")
+        except (CalibrationError, KeyError):
+            continue
+        if calib.camera is None:
+            continue
+        if geometry is None:
+            geometry = sweep_geometry(calib.grid, calib.camera, model.rings, model.sweep_hypotheses)
+        elif not member_offsets_match(calib.grid, model.rings, geometry[0]):
+            raise PlenodepthError(
+                f"{cap['path']}: its microlens lattice differs from the other training captures'; "
+                "a sweep front end needs one lattice (train separate models)"
+            )
+    if geometry is None:
+        raise PlenodepthError(
+            f"{dataset}: no training capture with a calibration.json holding the camera optics; "
+            "the sweep front end needs them"
+        )
+    return replace(model, sweep_offsets_px=geometry[0], sweep_factors=geometry[1])
 
 
 def training_mirror(info: dict[str, Any], rings: int) -> tuple[int, np.ndarray] | None:
