@@ -76,3 +76,16 @@ def test_sweep_model_shapes_and_round_trip(tmp_path: Path) -> None:
         assert torch.equal(net(x), back(x))
     with pytest.raises(ValueError, match="geometry"):
         MicrolensDepthNet(ModelConfig.preset("tiny", front_end="sweep"))
+
+
+def test_inference_refuses_a_sweep_model_on_another_lattice() -> None:
+    from plenodepth.errors import ModelError
+    from plenodepth.sparse.inference import check_compatible
+
+    offsets, factors = sweep_geometry(GRID, CAMERA, 1, 24)
+    cfg = ModelConfig.preset("tiny", front_end="sweep", sweep_offsets_px=offsets,
+                             sweep_factors=factors)  # fmt: skip
+    card = {"rings": 1, "camera": CAMERA.to_dict(), "model": cfg.to_dict()}
+    check_compatible(card, CAMERA, 1, "here", GRID)
+    with pytest.raises(ModelError, match="lattice"):
+        check_compatible(card, CAMERA, 1, "here", GRID.replace(rotation_rad=0.03))

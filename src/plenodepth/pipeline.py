@@ -105,7 +105,7 @@ def sparse_stage(
     with _timed(timings, "load_model"):
         net, card = resolve_model(config.model, device=device)
         where = str(capture.path) if capture.path is not None else "capture"
-        check_compatible(card, capture.camera, net.config.rings, where)
+        check_compatible(card, capture.camera, net.config.rings, where, capture.grid)
     with _timed(timings, "stacks"):
         batch = capture_stacks(capture, rings=net.config.rings, size=net.config.size)
     with _timed(timings, "sparse"):

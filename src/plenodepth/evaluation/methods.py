@@ -196,7 +196,8 @@ class CaptureContext:
 
         def run() -> Any:
             net, card = self.shared.model(key)
-            check_compatible(card, self.capture.camera, net.config.rings, self.name)
+            check_compatible(card, self.capture.camera, net.config.rings, self.name,
+                             self.capture.grid)
             batch = self.stacks(net.config.rings)
             return sparse_from_batch(net, card, batch, None, self.shared.settings.device)
 

@@ -12,6 +12,7 @@ import torch
 
 from ..capture import Capture
 from ..errors import ModelError
+from ..grid import MicrolensGrid
 from ..optics import Camera
 from ..sparse_depth import SparseDepth
 from ..stacks.dataset import unit_float
@@ -50,10 +51,27 @@ def resolve_model(
     return load_model(path, device=device)
 
 
-def check_compatible(card: dict[str, Any], camera: Camera | None, rings: int, where: str) -> None:
-    """Refuse a model trained for other optics or another flower-stack layout."""
+def check_compatible(
+    card: dict[str, Any],
+    camera: Camera | None,
+    rings: int,
+    where: str,
+    grid: MicrolensGrid | None = None,
+) -> None:
+    """Refuse a model trained for other optics or another flower-stack layout (and, for a
+    sweep front end, another lattice: its warps are built for the training lattice)."""
     if card.get("rings") != rings:
         raise ModelError(f"{where}: model reads rings={card.get('rings')}, not rings={rings}")
+    model_cfg = card.get("model") or {}
+    if grid is not None and model_cfg.get("front_end") == "sweep":
+        from .sweep_features import member_offsets_match
+
+        if not member_offsets_match(grid, rings, model_cfg.get("sweep_offsets_px", ())):
+            raise ModelError(
+                f"{where}: the model's plane-sweep front end was built for another microlens "
+                "lattice (pitch or rotation differ by more than 0.2 px over a stack); train a "
+                "model on captures of this camera"
+            )
     trained = card.get("camera")
     if camera is None or not isinstance(trained, dict):
         return
@@ -119,6 +137,6 @@ def predict(
 
     net, card = resolve_model(model, device=device)
     where = str(capture.path) if capture.path is not None else "capture"
-    check_compatible(card, capture.camera, net.config.rings, where)
+    check_compatible(card, capture.camera, net.config.rings, where, capture.grid)
     batch = capture_stacks(capture, rings=net.config.rings, size=net.config.size)
     return sparse_from_batch(net, card, batch, texture_threshold, device, batch_size)
