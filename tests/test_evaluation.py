@@ -249,8 +249,10 @@ def test_presets_split_and_seeds() -> None:
     assert (lfs.n_captures, lfs.n_train, lfs.n_test) == (59, 49, 10)
     train, test = split_captures(lfs.n_captures, lfs.n_test / lfs.n_captures, lfs.split_seed)
     assert (len(train), len(test)) == (49, 10)
+    shipped = shipped_scene_seeds()  # parsed from the shipped model card
+    assert len(shipped) >= 870
     for p in PRESETS.values():
-        assert not preset_scene_seeds(p) & shipped_scene_seeds(), p.name
+        assert not preset_scene_seeds(p) & shipped, p.name
 
 
 def test_mini_benchmark_end_to_end(tmp_path: Path) -> None:

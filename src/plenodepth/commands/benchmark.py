@@ -18,7 +18,7 @@ presets:
   mini      6 captures of 256 x 256 px, a tiny model, 1 short epoch each: a smoke test (CI),
             its numbers are not a result; a few minutes at most on 2 CPU cores
   lfs-sim   59 captures of 1024 x 1024 px (16 rays/px), split 49 / 10, the `cpu` model preset
-            with a short CPU schedule; about 45 minutes on a 2-core CPU
+            with a short CPU schedule; 58 min on a shared 2-core CPU VM
 
 Renders, stack sets and trained models are kept in --work (default:
 ~/.cache/plenodepth/benchmark/PRESET) and reused when the same configuration made them, so an

@@ -12,8 +12,8 @@ Steps (each reuses its result from the work folder when the same configuration m
 4. score every method on the test captures (``evaluate_captures``) and write ``tables.md``,
    ``results.json`` and the figures into ``--out`` atomically.
 
-Seeds never overlap those of the shipped weights' training data (``SHIPPED_TRAINING_SEEDS``), so
-the shipped weights are scored as an extra Table I row.
+Seeds never overlap those of the shipped weights' training data (read from their model card,
+:func:`shipped_training_seeds`), so the shipped weights are scored as an extra Table I row.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import time
 from collections.abc import Callable, Sequence
@@ -38,9 +39,7 @@ from ..errors import PlenodepthError
 from ..io import atomic_write_json, refuse_overwrite
 from .methods import ALIGNERS
 
-#: (dataset seed, scene count) of the simulated sets the shipped weights were trained on
-#: (``weights/mdn-r5-like.json``, "data_commands").
-SHIPPED_TRAINING_SEEDS: tuple[tuple[int, int], ...] = ((100, 30), (500, 240), (700, 600))
+_SIMULATE_ARGS = re.compile(r"--scenes\s+(\d+)\s+--seed\s+(\d+)")
 
 
 @dataclass(frozen=True)
@@ -164,18 +163,30 @@ PRESETS: dict[str, BenchmarkPreset] = {
         ablations=("main", "rings0", "rings2", "parallel-shared", "weighted-mask"),
         jobs=2,
         left_out=(
-            "parallel encoders with separate weights: the `separate` variant trains at about "
-            "50 stacks/s on this CPU (30x slower than the shared variant), so it does not fit "
-            "the CPU budget; `--preset mini` still runs it end to end",
+            "parallel encoders with separate weights (one encoder per micro-image): on this "
+            "CPU its first epoch had not finished after 5.5 min on one core, against about "
+            "2.5-3 min per epoch for the shared variant, so the six epochs did not fit the "
+            "CPU budget; `--preset mini` still trains and scores it end to end",
         ),
     ),
 }
 
 
+def shipped_training_seeds() -> list[tuple[int, int]]:
+    """``(dataset seed, scene count)`` of every ``plenodepth simulate`` command in the shipped
+    model card's ``training.data_commands``."""
+    from ..sparse.inference import default_model_path
+
+    card = json.loads(default_model_path().with_suffix(".json").read_text())
+    commands = card.get("training", {}).get("data_commands", [])
+    found = [m for c in commands for m in _SIMULATE_ARGS.findall(c)]
+    return [(int(seed), int(n)) for n, seed in found]
+
+
 def shipped_scene_seeds() -> set[int]:
     from ..simulate.dataset import scene_seed
 
-    return {scene_seed(s, i) for s, n in SHIPPED_TRAINING_SEEDS for i in range(n)}
+    return {scene_seed(s, i) for s, n in shipped_training_seeds() for i in range(n)}
 
 
 def preset_scene_seeds(preset: BenchmarkPreset) -> set[int]:
@@ -426,6 +437,8 @@ def _ensure_models(
     todo.sort(
         key=lambda a: -(a["ablation"]["rings"] + (a["ablation"]["parallel_encoders"] != "none"))
     )
+    if len(todo) == 1:  # runs in this process: give it every thread the workers would have had
+        todo[0]["threads"] = p.jobs * p.threads_per_job if p.jobs > 1 else None
     seconds = _map(_train, todo, p.jobs, "train", progress and p.jobs > 1)
     names = [Path(a["out"]).name.rsplit("-", 1)[0] for a in todo]
     return models, {n: round(s, 2) for n, s in zip(names, seconds, strict=True)}
@@ -505,9 +518,6 @@ def run_benchmark(
         "train_s": {n: recorded_seconds(m.parent / "done.json") for n, m in models.items()},
     }
     timings["steps_as_made"] = as_made
-    made_total = (as_made["render_s"] or 0.0) + sum(
-        v or 0.0 for v in (*as_made["build_s"].values(), *as_made["train_s"].values())
-    )
 
     hw = hardware()
     n_stacks = {r: load_dataset_info(d)["splits"] for r, d in datasets.items()}
@@ -523,11 +533,11 @@ def run_benchmark(
         f"{' (reused)' if reused else ''}, stacks {sum(timings['build_s'].values()):.0f} s, "
         f"training {sum(timings['train_s'].values()):.0f} s, evaluation "
         f"{timings['evaluate_s']:.0f} s; steps reused from the work folder cost ~0 here). "
-        f"Each step as it was first made: render {_fmt_s(as_made['render_s'])}, stacks "
-        f"{_fmt_s(sum(v or 0.0 for v in as_made['build_s'].values()))}, training "
-        f"{_fmt_s(sum(v or 0.0 for v in as_made['train_s'].values()))} "
-        f"(render + stacks + training + this evaluation: "
-        f"{(made_total + timings['evaluate_s']) / 60:.1f} min).",
+        f"Each step as it was first made: render {_fmt_s(as_made['render_s'])} (elapsed, "
+        f"{p.jobs} processes), stacks "
+        f"{_fmt_s(sum(v or 0.0 for v in as_made['build_s'].values()))} and training "
+        f"{_fmt_s(sum(v or 0.0 for v in as_made['train_s'].values()))} (both summed over "
+        f"jobs, up to {p.jobs} of which ran at once).",
         "",
         f"Data: {p.n_captures} simulated {p.camera} captures, {p.size[0]} x {p.size[1]} px "
         f"centred sensor crops, {p.samples} rays per pixel, dataset seed {p.seed} (scene seeds "
