@@ -410,19 +410,13 @@ def build_capture(
         source["xml"] = Path(xml).name
         cal_source = f"raytrix xml {Path(xml).name}"
     else:
-        from .calibration import calibrate_white_image
-        from .errors import CalibrationError
+        from .calibration import calibrate_white_file
 
         assert white is not None and white_img is not None
-        try:
-            fit = calibrate_white_image(white_img, opts.white_pitch_px, opts.white_orientation)
-        except CalibrationError as exc:
-            raise CalibrationError(f"{white}: {exc}") from None
-        grid = fit.grid
-        cal_source = (
-            f"white image {Path(white).name} (fit RMS {fit.fit_rms_px:.4f} px over "
-            f"{fit.n_used} of {fit.n_detected} micro-images)"
+        fit, cal_source = calibrate_white_file(
+            white_img, white, opts.white_pitch_px, opts.white_orientation
         )
+        grid = fit.grid
         notes.append(
             "lens types cannot be seen in a white image: the default type order is assumed "
             "(a Raytrix XML carries the real one)"

@@ -20,6 +20,7 @@ from .capture import Capture
 from .colour import linear_to_srgb8
 from .device import resolve_device
 from .errors import PlenodepthError
+from .io import json_default
 from .sparse_depth import SparseDepth
 
 SPARSE_METHODS = ("network", "geometric")
@@ -263,13 +264,7 @@ def write_outputs(
             "notes": result.notes,
         }
         report.update(extra_report or {})
-        atomic_write_json(tmp / "report.json", json.loads(json.dumps(report, default=_jsonable)))
+        atomic_write_json(tmp / "report.json", json.loads(json.dumps(report, default=json_default)))
     return out
 
 
-def _jsonable(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)

@@ -6,6 +6,7 @@ from .json_format import Calibration, load_calibration, save_calibration
 from .raytrix import RaytrixCalibration, read_raytrix_calibration, read_raytrix_xml
 from .white import (
     WhiteCalibration,
+    calibrate_white_file,
     calibrate_white_image,
     estimate_lattice,
     synthetic_white_image,
@@ -16,6 +17,7 @@ __all__ = [
     "Calibration",
     "RaytrixCalibration",
     "WhiteCalibration",
+    "calibrate_white_file",
     "calibrate_white_image",
     "estimate_lattice",
     "load_calibration",

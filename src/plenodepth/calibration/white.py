@@ -40,7 +40,9 @@ index); otherwise its signature is left in ``residuals_px``.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -51,6 +53,7 @@ from ..grid import MicrolensGrid, Orientation, hex_round
 
 __all__ = [
     "WhiteCalibration",
+    "calibrate_white_file",
     "calibrate_white_image",
     "estimate_lattice",
     "synthetic_white_image",
@@ -588,3 +591,26 @@ def synthetic_white_image(
     if noise_sigma > 0.0:
         out += np.random.default_rng(seed).normal(0.0, noise_sigma, size=out.shape)
     return np.clip(out, 0.0, 1.0)
+
+
+def calibrate_white_file(
+    image: ArrayLike,
+    path: str | os.PathLike[str],
+    pitch_hint_px: float | None = None,
+    orientation: Orientation | None = None,
+    *,
+    fit_distortion: bool = False,
+) -> tuple[WhiteCalibration, str]:
+    """:func:`calibrate_white_image` of the white image read from ``path``: errors name the file,
+    and the second value is the calibration's ``source`` line (file name and fit quality)."""
+    try:
+        fit = calibrate_white_image(
+            image, pitch_hint_px, orientation, fit_distortion=fit_distortion
+        )
+    except CalibrationError as exc:
+        raise CalibrationError(f"{path}: {exc}") from None
+    source = (
+        f"white image {Path(path).name} (fit RMS {fit.fit_rms_px:.4f} px over "
+        f"{fit.n_used} of {fit.n_detected} micro-images)"
+    )
+    return fit, source

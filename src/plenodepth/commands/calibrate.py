@@ -111,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from ..calibration import Calibration, save_calibration
-    from ..errors import CalibrationError, PlenodepthError
+    from ..errors import PlenodepthError
     from ..io import refuse_overwrite
 
     if args.optics is not None:
@@ -152,22 +152,14 @@ def run(args: argparse.Namespace) -> int:
     else:
         if args.image_size is not None:
             raise PlenodepthError("--image-size applies to --raytrix; a white image has its own")
-        from ..calibration import calibrate_white_image
+        from ..calibration import calibrate_white_file
         from ..io import read_image
 
         path = Path(args.white_image)
-        image = read_image(path)
-        try:
-            result = calibrate_white_image(
-                image, args.pitch, args.orientation, fit_distortion=args.fit_distortion
-            )
-        except CalibrationError as exc:
-            raise CalibrationError(f"{path}: {exc}") from None
-        grid = result.grid
-        source = (
-            f"white image {path.name} (fit RMS {result.fit_rms_px:.4f} px over "
-            f"{result.n_used} of {result.n_detected} micro-images)"
+        result, source = calibrate_white_file(
+            read_image(path), path, args.pitch, args.orientation, fit_distortion=args.fit_distortion
         )
+        grid = result.grid
         fit_line = f"fit RMS {result.fit_rms_px:.4f} px"
         n_found = f", {result.n_detected} detected, {result.n_used} used in the fit"
 

@@ -9,9 +9,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from ..io import atomic_write_bytes, atomic_write_json, atomic_write_text, staged_output_dir
+from ..io import (
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    json_default,
+    staged_output_dir,
+)
 from .figures import error_vs_depth_png, qualitative_png
 from .protocol import EvaluationResult
 
@@ -38,14 +42,6 @@ def load_average() -> list[float] | None:
         return None
 
 
-def _jsonable(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    return str(o)
 
 
 def write_report(
@@ -75,7 +71,7 @@ def write_report(
                 )
                 atomic_write_bytes(tmp / FIGURES / f"error_vs_depth_{name}.png", png)
         data = {**(extra_json or {}), "evaluation": result.to_json()}
-        atomic_write_json(tmp / "results.json", json.loads(json.dumps(data, default=_jsonable)))
+        atomic_write_json(tmp / "results.json", json.loads(json.dumps(data, default=json_default)))
         atomic_write_text(tmp / "tables.md", markdown)
     return out
 
