@@ -1,7 +1,8 @@
 """Microlens Depth Network inference speed: stacks per second on this machine.
 
 Prints ONE JSON line: for each preset, stacks/s at the best of several batch sizes (inference
-mode, float32, the shipped model's widths for "cpu"), parameters, MFLOPs per stack and the paper's
+mode, float32, the shipped model's widths for "cpu", and "cpu+sweep" with the plane-sweep front
+end), parameters, MFLOPs per stack and the paper's
 V100 figure (84,650 stacks in 10.54 min = 134 stacks/s) for scale.
 Usage: ``python benchmarks/bench_sparse.py [--stacks 8192] [--threads N] [--device cpu|cuda]``.
 """
@@ -14,7 +15,10 @@ import time
 
 import torch
 
+from plenodepth.grid import MicrolensGrid
+from plenodepth.optics import Camera
 from plenodepth.sparse.model import MicrolensDepthNet, ModelConfig, describe
+from plenodepth.sparse.sweep_features import sweep_geometry
 
 PAPER_STACKS_PER_S = 84650 / (10.54 * 60)
 
@@ -46,8 +50,17 @@ def main() -> None:
     out: dict[str, object] = {"device": args.device, "threads": torch.get_num_threads(),
                               "paper_v100_stacks_per_s": round(PAPER_STACKS_PER_S, 1)}  # fmt: skip
     x = torch.rand(args.stacks, 21, 23, 23, device=args.device)
-    for preset in ("cpu", "paper"):
-        net = MicrolensDepthNet(ModelConfig.preset(preset)).eval().to(args.device)
+    grid = MicrolensGrid.for_camera(Camera.preset("r5-like"))
+    offsets, factors = sweep_geometry(grid, Camera.preset("r5-like"), 1, 24)
+    configs = {
+        "cpu": ModelConfig.preset("cpu"),
+        "paper": ModelConfig.preset("paper"),
+        # The plane-sweep front end (beyond the paper) on the cpu widths.
+        "cpu+sweep": ModelConfig.preset("cpu", front_end="sweep", sweep_offsets_px=offsets,
+                                        sweep_factors=factors),
+    }  # fmt: skip
+    for preset, config in configs.items():
+        net = MicrolensDepthNet(config).eval().to(args.device)
         rates = {b: stacks_per_s(net, x, b) for b in (256, 1024, 4096)}
         best_batch = max(rates, key=rates.get)
         d = describe(net)
