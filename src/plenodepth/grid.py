@@ -59,6 +59,16 @@ RING2_OFFSETS = np.array(
 RING_OFFSETS = {1: RING1_OFFSETS, 2: RING2_OFFSETS}
 
 
+def stack_offsets(rings: int) -> NDArray[np.int64]:
+    """Axial offsets ``(M, 2)`` of a flower stack's members in stack order: the centre
+    ``(0, 0)``, then ring 1, then ring 2 (as :meth:`MicrolensGrid.stack_members`)."""
+    if rings not in (0, 1, 2):
+        raise ValueError(f"rings must be 0, 1 or 2, got {rings}")
+    return np.concatenate(
+        [np.zeros((1, 2), dtype=np.int64)] + [RING_OFFSETS[r] for r in range(1, rings + 1)]
+    )
+
+
 def axial_to_offset(axial: ArrayLike) -> NDArray[np.int64]:
     """Axial ``(a0, a1)`` -> offset ``(row, col)`` of the rows lattice (odd rows shifted +1/2)."""
     a = np.asarray(axial, dtype=np.int64)
@@ -348,9 +358,7 @@ class MicrolensGrid:
         "columns": the x mirror) and is ``None`` for a rotated one, where no pixel-exact mirror
         exists. Used as an exact data augmentation in training.
         """
-        offsets = np.concatenate(
-            [np.zeros((1, 2), dtype=np.int64)] + [RING_OFFSETS[r] for r in range(1, rings + 1)]
-        )
+        offsets = stack_offsets(rings)
         dirs = offsets @ self.basis
         rel_type = (offsets[:, 0] - offsets[:, 1]) % 3
         for axis in (0, 1):

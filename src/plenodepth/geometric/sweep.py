@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from numpy.typing import NDArray
 
-from ..grid import RING_OFFSETS, MicrolensGrid
+from ..grid import MicrolensGrid, stack_offsets
 from ..optics import Camera
 from .config import GeometricConfig, v_of_k, valid_radius_px
 from .defocus import defocus_factor_px, field_coefficient, radial_centroid_mm
@@ -59,8 +59,8 @@ class PairSweep:
             (origin[:, 0] >= 0) & (origin[:, 1] >= 0)
             & (origin[:, 0] + self.sn <= w) & (origin[:, 1] + self.sn <= h)
         )  # fmt: skip
-        nb_all = np.concatenate([grid.neighbours(r) for r in range(1, config.rings + 1)], axis=1)
-        offsets = np.concatenate([RING_OFFSETS[r] for r in range(1, config.rings + 1)])
+        nb_all = grid.stack_members(config.rings)[:, 1:]
+        offsets = stack_offsets(config.rings)[1:]
         self.base_nominal = offsets.astype(np.float64) @ grid.basis
         self.lens_index = lens_index
         self.centre_ok = crop_ok[lens_index]

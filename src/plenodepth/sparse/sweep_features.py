@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from numpy.typing import NDArray
 from torch import nn
 
-from ..grid import RING_OFFSETS, MicrolensGrid
+from ..grid import MicrolensGrid, stack_offsets
 from ..optics import Camera
 
 #: Depth span the hypotheses cover (a margin around the 0.3-2 m working range).
@@ -36,7 +36,7 @@ def sweep_geometry(
 ) -> tuple[tuple[tuple[float, float], ...], tuple[float, ...]]:
     """Member offsets ``(M - 1)`` x 2 px (stack order, centre excluded) and ``K`` disparity
     factors spaced evenly in ``f`` (even in disparity, so even in matching precision)."""
-    offsets = np.concatenate([RING_OFFSETS[r] for r in range(1, rings + 1)]) @ grid.basis
+    offsets = member_offsets_px(grid, rings)
     z_lo, z_hi = SWEEP_RANGE_M
     v = camera.virtual_depth(np.array([z_lo, z_hi]))
     f = camera.disparity_px(v, 1.0)
@@ -91,11 +91,15 @@ class SweepFrontEnd(nn.Module):
         return torch.where(count > 0, cost / count.clamp_min(1.0), NO_MATCH_COST)
 
 
+def member_offsets_px(grid: MicrolensGrid, rings: int) -> NDArray[np.float64]:
+    """Micro-image offsets ``(M - 1, 2)`` px of the stack members around the centre lens."""
+    return stack_offsets(rings)[1:] @ grid.basis
+
+
 def member_offsets_match(
     grid: MicrolensGrid, rings: int, offsets_px: Sequence[Sequence[float]], tol_px: float = 0.2
 ) -> bool:
     """Whether ``grid``'s member offsets equal those a sweep model was built for."""
-    ours: NDArray[np.float64] = np.concatenate([RING_OFFSETS[r] for r in range(1, rings + 1)])
-    ours = ours @ grid.basis
+    ours = member_offsets_px(grid, rings)
     theirs = np.asarray(offsets_px, dtype=np.float64)
     return ours.shape == theirs.shape and bool(np.all(np.abs(ours - theirs) <= tol_px))

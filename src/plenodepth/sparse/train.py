@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..calibration import Calibration
 from ..device import resolve_device
 from ..errors import PlenodepthError
 from ..metrics import METRIC_KEYS, depth_metrics
@@ -222,8 +223,9 @@ def train(
             f"--gt {source}"
         )
     config = replace(config, gt=source)
-    camera = training_camera(info)  # read once: the card is rewritten at every better epoch
-    mirror = training_mirror(info, config.model.rings) if config.mirror else None
+    calibrations = training_calibrations(info)
+    camera = training_camera(info, calibrations)  # read once: the card is rewritten each epoch
+    mirror = training_mirror(calibrations, config.model.rings) if config.mirror else None
     init_state = None
     if config.init:
         init_net, _ = load_model(config.init)
@@ -238,7 +240,7 @@ def train(
         mean, std = target_stats(train_arr["centre_depth"], config.model.depth_space)
         cfg = replace(config, model=replace(config.model, target_mean=mean, target_std=std))
         if cfg.model.front_end == "sweep" and not cfg.model.sweep_factors:
-            cfg = replace(cfg, model=_with_sweep_geometry(cfg.model, info, dataset))
+            cfg = replace(cfg, model=_with_sweep_geometry(cfg.model, calibrations, dataset))
 
     torch.manual_seed(cfg.seed)
     net = MicrolensDepthNet(cfg.model)
@@ -342,25 +344,36 @@ def _config_dict(cfg: TrainConfig) -> dict[str, Any]:
     return d
 
 
-def _with_sweep_geometry(model: ModelConfig, info: dict[str, Any], dataset: Any) -> ModelConfig:
-    """Fill a sweep front end's member offsets and hypotheses from the training lattice."""
+def training_calibrations(info: dict[str, Any]) -> list[tuple[str, Calibration | None]]:
+    """``(path, calibration or None)`` of every training capture, each file read once."""
     from ..calibration import load_calibration
     from ..errors import CalibrationError
+
+    out: list[tuple[str, Calibration | None]] = []
+    for cap in info.get("captures", []):
+        path = str(cap.get("path", "?"))
+        try:
+            out.append((path, load_calibration(Path(cap["path"]) / "calibration.json")))
+        except (CalibrationError, KeyError):
+            out.append((path, None))
+    return out
+
+
+def _with_sweep_geometry(
+    model: ModelConfig, calibrations: list[tuple[str, Calibration | None]], dataset: Any
+) -> ModelConfig:
+    """Fill a sweep front end's member offsets and hypotheses from the training lattice."""
     from .sweep_features import member_offsets_match, sweep_geometry
 
     geometry = None
-    for cap in info.get("captures", []):
-        try:
-            calib = load_calibration(Path(cap["path"]) / "calibration.json")
-        except (CalibrationError, KeyError):
-            continue
-        if calib.camera is None:
+    for path, calib in calibrations:
+        if calib is None or calib.camera is None:
             continue
         if geometry is None:
             geometry = sweep_geometry(calib.grid, calib.camera, model.rings, model.sweep_hypotheses)
         elif not member_offsets_match(calib.grid, model.rings, geometry[0]):
             raise PlenodepthError(
-                f"{cap['path']}: its microlens lattice differs from the other training captures'; "
+                f"{path}: its microlens lattice differs from the other training captures'; "
                 "a sweep front end needs one lattice (train separate models)"
             )
     if geometry is None:
@@ -371,18 +384,15 @@ def _with_sweep_geometry(model: ModelConfig, info: dict[str, Any], dataset: Any)
     return replace(model, sweep_offsets_px=geometry[0], sweep_factors=geometry[1])
 
 
-def training_mirror(info: dict[str, Any], rings: int) -> tuple[int, np.ndarray] | None:
+def training_mirror(
+    calibrations: list[tuple[str, Calibration | None]], rings: int
+) -> tuple[int, np.ndarray] | None:
     """The stack mirror shared by every training capture's lattice, or None if any lacks one."""
-    from ..calibration import load_calibration
-    from ..errors import CalibrationError
-
     found: set[tuple[int, tuple[int, ...]]] = set()
-    for cap in info.get("captures", []):
-        try:
-            grid = load_calibration(Path(cap["path"]) / "calibration.json").grid
-        except (CalibrationError, KeyError):
+    for _, calib in calibrations:
+        if calib is None:
             return None  # lattice unknown: never guess a mirror
-        mirror = grid.stack_mirror(rings)
+        mirror = calib.grid.stack_mirror(rings)
         if mirror is None:
             return None
         found.add((mirror[0], tuple(int(i) for i in mirror[1])))
@@ -392,19 +402,15 @@ def training_mirror(info: dict[str, Any], rings: int) -> tuple[int, np.ndarray] 
     return axis, np.asarray(source, dtype=np.intp)
 
 
-def training_camera(info: dict[str, Any]) -> dict[str, Any] | None:
+def training_camera(
+    info: dict[str, Any], calibrations: list[tuple[str, Calibration | None]]
+) -> dict[str, Any] | None:
     """Optics of the training captures (from the first capture's calibration, else the preset)."""
-    from ..calibration import load_calibration
-    from ..errors import CalibrationError
     from ..optics import Camera
 
-    for cap in info.get("captures", []):
-        try:
-            cam = load_calibration(Path(cap["path"]) / "calibration.json").camera
-        except (CalibrationError, KeyError):
-            continue
-        if cam is not None:
-            return cam.to_dict()
+    for _, calib in calibrations:
+        if calib is not None and calib.camera is not None:
+            return calib.camera.to_dict()
     name = info.get("camera")
     if isinstance(name, str) and name in Camera.preset_names():
         return Camera.preset(name).to_dict()
