@@ -232,3 +232,93 @@ def test_cosine_schedule_is_a_function_of_the_epoch() -> None:
     assert epoch_lr(TrainConfig(lr=2e-3), 7) == 2e-3
     with pytest.raises(Exception, match="unknown lr schedule"):
         epoch_lr(TrainConfig(lr_schedule="step"), 0)
+
+
+def test_laplace_nll_ignores_masked_pixels_and_calibrates_the_scale() -> None:
+    from plenodepth.sparse.losses import laplace_nll
+
+    pred = torch.zeros(2, 1, 5, 5)
+    target = torch.full((2, 1, 5, 5), 0.2)
+    mask = torch.zeros(2, 1, 5, 5, dtype=torch.bool)
+    mask[:, :, :3] = True
+    target[~mask] = float("nan")  # masked pixels may hold anything, even NaN
+    # For a fixed error e the likelihood e / b + log b is smallest at b = e (Laplace MLE).
+    scales = torch.linspace(-4.0, 0.0, 401)
+    losses = [float(laplace_nll(pred, torch.full_like(pred, s), target, mask)) for s in scales]
+    best = float(scales[int(np.argmin(losses))])
+    assert best == pytest.approx(np.log(0.2), abs=0.02)
+    assert np.isfinite(losses).all()
+
+
+def test_uncertainty_channel_extends_a_trained_net_without_changing_depth() -> None:
+    from plenodepth.sparse.model import INITIAL_SCALE, with_uncertainty
+
+    torch.manual_seed(0)
+    net = MicrolensDepthNet(ModelConfig.preset("tiny", target_mean=0.1, target_std=0.5)).eval()
+    wide = with_uncertainty(net).eval()
+    assert wide.config.uncertainty and wide.config.out_channels == 2
+    x = torch.rand(4, 21, 23, 23)
+    with torch.inference_mode():
+        torch.testing.assert_close(net(x), wide(x))
+        assert wide.forward_normalised(x).shape == (4, 2, 23, 23)
+        z, u = wide.centre_prediction(x)
+    torch.testing.assert_close(z, net.centre_depth(x))
+    # A fresh channel says INITIAL_SCALE everywhere: in log depth, b * std relative error.
+    torch.testing.assert_close(u, torch.full_like(u, INITIAL_SCALE * 0.5))
+    assert net.centre_prediction(x)[1] is None
+
+
+def test_laplace_training_filters_by_predicted_uncertainty(
+    tiny_dataset: Path, tmp_path: Path
+) -> None:
+    from plenodepth.sparse.inference import predict_stacks_with_uncertainty, sparse_from_batch
+    from plenodepth.stacks import capture_stacks
+
+    card = train(tiny_dataset, tmp_path / "run", _cfg(epochs=2, loss="laplace-nll"),
+                 progress=False)  # fmt: skip
+    assert card["model"]["uncertainty"] is True
+    table = card["test_metrics"]["uncertainty_filter"]
+    coverage = [row["coverage"] for row in table]
+    assert coverage == sorted(coverage) and 0.0 <= coverage[0] <= coverage[-1] <= 1.0
+    net, card = load_model(tmp_path / "run" / "model.safetensors")
+    from plenodepth.capture import load_capture
+    from plenodepth.stacks.dataset import read_dataset_info
+
+    cap = load_capture(read_dataset_info(tiny_dataset)["captures"][0]["path"])
+    batch = capture_stacks(cap, rings=1, size=23)
+    z, u = predict_stacks_with_uncertainty(net, batch.stacks)
+    assert u is not None and (u > 0).all() and np.isfinite(z).all()
+    limit = float(np.median(u))
+    sparse = sparse_from_batch(net, card, batch, texture_threshold=0.0, max_uncertainty=limit)
+    np.testing.assert_array_equal(sparse.kept, u <= limit)
+    np.testing.assert_array_equal(sparse.uncertainty, u)
+    assert sparse.to_csv().splitlines()[0] == "x,y,z_m,texture,kept,uncertainty"
+    off = sparse_from_batch(net, card, batch, texture_threshold=0.0, max_uncertainty=np.inf)
+    assert off.kept.all()
+    # A depth-only fine-tune of an uncertainty model would let that channel go stale.
+    with pytest.raises(PlenodepthError, match="laplace-nll"):
+        train(tiny_dataset, tmp_path / "ft",
+              _cfg(epochs=1, init=str(tmp_path / "run" / "model.safetensors")),
+              progress=False)  # fmt: skip
+
+
+def test_stack_input_norm_ignores_exposure() -> None:
+    def encoder_input(cfg: ModelConfig, x: torch.Tensor) -> torch.Tensor:
+        net = MicrolensDepthNet(cfg).eval()
+        seen: list[torch.Tensor] = []
+        net.encoder[0].register_forward_pre_hook(lambda _m, a: seen.append(a[0].clone()))
+        with torch.inference_mode():
+            net(x)
+        return seen[0]
+
+    x = torch.rand(3, 21, 23, 23) * 0.5
+    norm, plain = ModelConfig.preset("tiny", input_norm="stack"), ModelConfig.preset("tiny")
+    a = encoder_input(norm, x)
+    torch.testing.assert_close(a.mean(dim=(1, 2, 3)), torch.zeros(3), atol=1e-5, rtol=0)
+    # A black-level offset vanishes exactly; a gain only moves it by the spread floor's share.
+    torch.testing.assert_close(encoder_input(norm, x + 0.1), a, atol=1e-5, rtol=0)
+    spread = x.std(dim=(1, 2, 3)).min()
+    assert (encoder_input(norm, 1.5 * x) - a).abs().max() < 0.02 / spread * a.abs().max()
+    torch.testing.assert_close(encoder_input(plain, x), x)  # the paper's input, untouched
+    with pytest.raises(ValueError, match="input_norm"):
+        ModelConfig.preset("tiny", input_norm="batch")

@@ -35,6 +35,8 @@ class PipelineConfig:
     sparse: str = "network"
     model: str | None = None
     texture_threshold: float | None = None
+    # Relative-uncertainty limit for networks that predict it (None: the model card's default).
+    max_uncertainty: float | None = None
     prior: str = "auto"
     prior_model: str | None = None
     prior_input_size: int = 518
@@ -110,7 +112,10 @@ def sparse_stage(
     with _timed(timings, "stacks"):
         batch = capture_stacks(capture, rings=net.config.rings, size=net.config.size)
     with _timed(timings, "sparse"):
-        sparse = sparse_from_batch(net, card, batch, config.texture_threshold, device)
+        sparse = sparse_from_batch(
+            net, card, batch, config.texture_threshold, device,
+            max_uncertainty=config.max_uncertainty,
+        )  # fmt: skip
     return sparse, batch.image
 
 

@@ -16,7 +16,8 @@ class SparseDepth:
     ``xy`` (N, 2) pixels, ``z_m`` (N,) metres (NaN where the method gave none), ``texture`` (N,)
     the stack's texture score, ``kept`` (N,) bool after the texture / confidence filter,
     ``lens_index`` (N,) index into the capture's grid, ``score`` (N,) a method-specific
-    confidence (higher is better), ``method`` a short name.
+    confidence (higher is better), ``method`` a short name, ``uncertainty`` (N,) the expected
+    absolute relative depth error where the method predicts one (else None).
     """
 
     xy: NDArray[np.float64]
@@ -27,6 +28,7 @@ class SparseDepth:
     score: NDArray[np.float32] | None = None
     method: str = ""
     info: dict[str, Any] = field(default_factory=dict)
+    uncertainty: NDArray[np.float32] | None = None
 
     def __post_init__(self) -> None:
         n = len(self.z_m)
@@ -48,16 +50,21 @@ class SparseDepth:
             xy=self.xy[k], z_m=self.z_m[k], texture=self.texture[k], kept=self.kept[k],
             lens_index=self.lens_index[k], score=None if self.score is None else self.score[k],
             method=self.method, info=dict(self.info),
+            uncertainty=None if self.uncertainty is None else self.uncertainty[k],
         )  # fmt: skip
 
     def to_csv(self) -> str:
-        """``x,y,z_m,texture,kept`` rows (the ``sparse.csv`` of ``plenodepth predict``)."""
-        lines = ["x,y,z_m,texture,kept"]
-        lines += [
+        """``x,y,z_m,texture,kept`` rows (the ``sparse.csv`` of ``plenodepth predict``), plus an
+        ``uncertainty`` column when the method predicts one."""
+        rows = [
             f"{x:.3f},{y:.3f},{z:.6f},{t:.6g},{int(k)}"
             for (x, y), z, t, k in zip(self.xy, self.z_m, self.texture, self.kept, strict=True)
         ]
-        return "\n".join(lines) + "\n"
+        header = "x,y,z_m,texture,kept"
+        if self.uncertainty is not None:
+            header += ",uncertainty"
+            rows = [f"{r},{u:.5g}" for r, u in zip(rows, self.uncertainty, strict=True)]
+        return "\n".join([header, *rows]) + "\n"
 
     def gt_at(self, depth_gt: NDArray[np.float32]) -> NDArray[np.float32]:
         """Ground truth at the points (see :func:`depth_at`)."""

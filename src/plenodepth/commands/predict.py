@@ -35,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", help="network weights (.safetensors); default: shipped")
     parser.add_argument("--texture-threshold", type=float, default=None,
                         help="texture filter threshold (default: from the model card)")  # fmt: skip
+    parser.add_argument("--max-uncertainty", type=float, default=None,
+                        help="drop lenses whose predicted relative depth error exceeds this "
+                             "(if the net predicts it; default: the card's; inf: off)")  # fmt: skip
     parser.add_argument("--prior", default="auto", choices=("auto", "depth-anything", "guided"),
                         help="relative depth prior; auto falls back to guided offline")  # fmt: skip
     parser.add_argument("--prior-model", help="Hugging Face id or local folder of Depth Anything")
@@ -78,8 +81,8 @@ def run(args: argparse.Namespace) -> int:
     capture = load_input(args)
     config = PipelineConfig(
         sparse=args.sparse, model=args.model, texture_threshold=args.texture_threshold,
-        prior=args.prior, prior_model=args.prior_model, prior_input_size=args.prior_input_size,
-        align=args.align, device=args.device,
+        max_uncertainty=args.max_uncertainty, prior=args.prior, prior_model=args.prior_model,
+        prior_input_size=args.prior_input_size, align=args.align, device=args.device,
     )  # fmt: skip
     result = run_pipeline(capture, config)
     for note in result.notes:

@@ -32,8 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--preset", default="cpu", choices=("cpu", "paper", "tiny"), help="network widths"
     )
     parser.add_argument(
-        "--loss", default="masked-mse", choices=("masked-mse", "weighted-mask", "huber")
-    )
+        "--loss", default="masked-mse",
+        choices=("masked-mse", "weighted-mask", "huber", "laplace-nll"),
+        help="laplace-nll adds an uncertainty channel the sparse filter uses (beyond the paper)",
+    )  # fmt: skip
     parser.add_argument(
         "--depth-space", default="log", choices=("log", "inverse", "metres"),
         help="what the network regresses internally (outputs are always metres)",
@@ -43,6 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="ablation: one encoder per microlens, fused in the bottleneck",
     )  # fmt: skip
     parser.add_argument("--rings", type=int, default=None, help="default: the dataset's rings")
+    parser.add_argument("--input-norm", default="none", choices=("none", "stack"),
+                        help="stack: standardise each stack before the encoder")  # fmt: skip
     parser.add_argument("--no-augment", action="store_true", help="disable photometric jitter")
     parser.add_argument("--front-end", default="none", choices=("none", "sweep"),
                         help="sweep: add a fixed plane-sweep cost volume to the input "
@@ -72,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     model = ModelConfig.preset(
         args.preset, rings=rings, depth_space=args.depth_space,
         parallel_encoders=args.parallel_encoders, front_end=args.front_end,
+        input_norm=args.input_norm,
     )  # fmt: skip
     cfg = TrainConfig(
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,

@@ -85,17 +85,34 @@ def check_compatible(
             )
 
 
-@torch.inference_mode()
 def predict_stacks(
     model: MicrolensDepthNet, stacks: np.ndarray, batch_size: int = 2048, device: str = "cpu"
 ) -> np.ndarray:
     """Centre-lens depth [m] of ``(N, C, S, S)`` uint8 or float [0, 1] stacks, batched."""
+    return predict_stacks_with_uncertainty(model, stacks, batch_size, device)[0]
+
+
+@torch.inference_mode()
+def predict_stacks_with_uncertainty(
+    model: MicrolensDepthNet, stacks: np.ndarray, batch_size: int = 2048, device: str = "cpu"
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Centre-lens depth [m] and relative uncertainty (None for a model without that channel,
+    see :meth:`MicrolensDepthNet.relative_uncertainty`) of ``(N, C, S, S)`` stacks."""
     model.eval()
-    out = np.empty(len(stacks), dtype=np.float32)
+    z = np.empty(len(stacks), dtype=np.float32)
+    unc = np.empty(len(stacks), dtype=np.float32) if model.config.uncertainty else None
     for s in range(0, len(stacks), batch_size):
         x = torch.from_numpy(unit_float(stacks[s : s + batch_size])).to(device)
-        out[s : s + len(x)] = model.centre_depth(x).float().cpu().numpy()
-    return out
+        depth, u = model.centre_prediction(x)
+        z[s : s + len(x)] = depth.float().cpu().numpy()
+        if unc is not None and u is not None:
+            unc[s : s + len(x)] = u.float().cpu().numpy()
+    return z, unc
+
+
+#: Default relative-uncertainty limit of the sparse filter for networks that predict it:
+#: keep the lenses whose expected absolute depth error is at most 10 %.
+DEFAULT_MAX_UNCERTAINTY = 0.10
 
 
 def sparse_from_batch(
@@ -105,19 +122,35 @@ def sparse_from_batch(
     texture_threshold: float | None = None,
     device: str = "cpu",
     batch_size: int = 2048,
+    max_uncertainty: float | None = None,
 ) -> SparseDepth:
-    """Run the network on a capture's stacks; ``kept`` is the texture filter's verdict."""
+    """Run the network on a capture's stacks.
+
+    ``kept`` is the texture filter's verdict and, for a network with an uncertainty channel,
+    also ``uncertainty <= max_uncertainty`` (default: the model card's, else
+    :data:`DEFAULT_MAX_UNCERTAINTY`; ``inf`` turns it off).
+    """
     from ..stacks import DEFAULT_TEXTURE_THRESHOLD
 
-    z = predict_stacks(net, batch.stacks, batch_size=batch_size, device=device)
+    z, unc = predict_stacks_with_uncertainty(net, batch.stacks, batch_size, device)
     thr = texture_threshold
     if thr is None:
         thr = float(card.get("texture_threshold", DEFAULT_TEXTURE_THRESHOLD))
     texture = np.asarray(batch.texture, dtype=np.float32)
+    kept = texture >= thr
+    info: dict[str, Any] = {"texture_threshold": thr, "model": card.get("name", "")}
+    score = texture
+    if unc is not None:
+        limit = max_uncertainty
+        if limit is None:
+            limit = float(card.get("max_uncertainty", DEFAULT_MAX_UNCERTAINTY))
+        kept &= unc <= limit
+        info["max_uncertainty"] = limit
+        score = (1.0 / (1.0 + unc)).astype(np.float32)
     return SparseDepth(
-        xy=np.asarray(batch.centres, dtype=np.float64), z_m=z, texture=texture,
-        kept=texture >= thr, lens_index=np.asarray(batch.lens_index), score=texture,
-        method="network", info={"texture_threshold": thr, "model": card.get("name", "")},
+        xy=np.asarray(batch.centres, dtype=np.float64), z_m=z, texture=texture, kept=kept,
+        lens_index=np.asarray(batch.lens_index), score=score, method="network", info=info,
+        uncertainty=unc,
     )  # fmt: skip
 
 
@@ -127,11 +160,13 @@ def predict(
     texture_threshold: float | None = None,
     device: str = "cpu",
     batch_size: int = 2048,
+    max_uncertainty: float | None = None,
 ) -> SparseDepth:
     """Sparse metric depth of every complete flower stack in ``capture``.
 
     ``kept`` marks the points that pass the texture filter (``texture >= texture_threshold``;
-    the default comes from the model card, else ``plenodepth.stacks.DEFAULT_TEXTURE_THRESHOLD``).
+    the default comes from the model card, else ``plenodepth.stacks.DEFAULT_TEXTURE_THRESHOLD``)
+    and, when the network predicts its uncertainty, ``uncertainty <= max_uncertainty``.
     """
     from ..stacks import capture_stacks
 
@@ -139,4 +174,6 @@ def predict(
     where = str(capture.path) if capture.path is not None else "capture"
     check_compatible(card, capture.camera, net.config.rings, where, capture.grid)
     batch = capture_stacks(capture, rings=net.config.rings, size=net.config.size)
-    return sparse_from_batch(net, card, batch, texture_threshold, device, batch_size)
+    return sparse_from_batch(
+        net, card, batch, texture_threshold, device, batch_size, max_uncertainty
+    )

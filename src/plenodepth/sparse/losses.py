@@ -7,7 +7,10 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 
-LossName = Literal["masked-mse", "weighted-mask", "huber"]
+LossName = Literal["masked-mse", "weighted-mask", "huber", "laplace-nll"]
+
+#: Losses that need the uncertainty channel of the network.
+UNCERTAINTY_LOSSES = ("laplace-nll",)
 
 
 def centre_weights(size: int, sigma_px: float = 4.0, floor: float = 0.1) -> torch.Tensor:
@@ -45,4 +48,25 @@ def masked_loss(
         per_px = diff * diff
     else:
         raise ValueError(f"unknown loss {kind!r}")
+    return (per_px * m).sum() / m.sum().clamp_min(1e-12)
+
+
+def laplace_nll(
+    pred: torch.Tensor,
+    log_scale: torch.Tensor,
+    target: torch.Tensor,
+    mask: torch.Tensor,
+    log_scale_range: tuple[float, float] = (-7.0, 3.0),
+) -> torch.Tensor:
+    """Laplace negative log-likelihood ``|p - y| / b + log b`` (constant dropped), ``b =
+    exp(log_scale)``, averaged over ``mask``.
+
+    Its minimiser in ``p`` is the median (an L1 fit, robust to the few wrong targets at
+    occlusion edges) and in ``b`` the expected absolute error, so ``b`` is a calibrated
+    per-pixel confidence. ``log_scale`` is clamped so a pixel cannot buy an unbounded reward.
+    """
+    m = mask.to(pred.dtype)
+    s = log_scale.clamp(*log_scale_range)
+    diff = torch.where(mask, pred - target, torch.zeros_like(pred)).abs()
+    per_px = diff * torch.exp(-s) + s
     return (per_px * m).sum() / m.sum().clamp_min(1e-12)

@@ -15,12 +15,19 @@ Output parameterisation: the last layer predicts a normalised value ``t`` and th
 (``"metres"``, the paper's). Log depth keeps relative errors even over 0.3-2 m and cannot go
 negative; outputs are always metres.
 
+Uncertainty (beyond the paper, ``uncertainty=True``): the decoder's last layer gives a second
+channel, the log of a Laplace scale ``b`` of ``t``, trained by the Laplace negative
+log-likelihood (:func:`plenodepth.sparse.losses.laplace_nll`). ``b`` is the expected absolute
+error of ``t``, so the network says which lenses it cannot read (weak texture, occlusion edges,
+blur) and the sparse filter can drop them; see :meth:`MicrolensDepthNet.relative_uncertainty`.
+
 "Parallel encoders" (the paper's ablation): each member crop of the stack goes through its own
 (or one shared) small encoder; the features are concatenated and fused in the bottleneck MLP.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, replace
 from typing import Any, Literal
 
@@ -30,6 +37,13 @@ from torch import nn
 DepthSpace = Literal["log", "inverse", "metres"]
 
 _STRIDES = (2, 1, 2, 1, 2)
+#: Range of the predicted log Laplace scale (normalised units): keeps the likelihood finite.
+LOG_SCALE_MIN, LOG_SCALE_MAX = -7.0, 3.0
+#: Spread floor of the per-stack input standardisation (unit-range colours): a flat stack is
+#: not blown up into noise.
+STACK_NORM_EPS = 0.02
+#: Initial Laplace scale of a fresh uncertainty channel (normalised units).
+INITIAL_SCALE = 0.3
 
 
 @dataclass(frozen=True)
@@ -51,6 +65,11 @@ class ModelConfig:
     sweep_hypotheses: int = 24
     sweep_offsets_px: tuple[tuple[float, float], ...] = ()
     sweep_factors: tuple[float, ...] = ()
+    # A second output channel: log Laplace scale of the normalised depth (see module docs).
+    uncertainty: bool = False
+    # "stack": each stack is standardised (zero mean, unit spread over all its pixels) before
+    # the encoder, so gain, exposure and vignetting residue need not be learned (beyond the paper).
+    input_norm: Literal["none", "stack"] = "none"
 
     def __post_init__(self) -> None:
         if self.rings not in (0, 1, 2):
@@ -64,6 +83,8 @@ class ModelConfig:
             self, "sweep_offsets_px", tuple((float(a), float(b)) for a, b in self.sweep_offsets_px)
         )
         object.__setattr__(self, "sweep_factors", tuple(float(f) for f in self.sweep_factors))
+        if self.input_norm not in ("none", "stack"):
+            raise ValueError(f"input_norm must be none or stack, got {self.input_norm!r}")
         if self.front_end not in ("none", "sweep"):
             raise ValueError(f"front_end must be none or sweep, got {self.front_end!r}")
         if self.front_end == "sweep" and (self.rings == 0 or self.parallel_encoders != "none"):
@@ -72,6 +93,11 @@ class ModelConfig:
     @property
     def n_members(self) -> int:
         return (1, 7, 19)[self.rings]
+
+    @property
+    def out_channels(self) -> int:
+        """Decoder output channels: the depth, plus its log scale with ``uncertainty``."""
+        return 2 if self.uncertainty else 1
 
     @property
     def in_channels(self) -> int:
@@ -110,6 +136,8 @@ class ModelConfig:
         d["mlp_hidden"] = tuple(d["mlp_hidden"])
         d["sweep_offsets_px"] = tuple(tuple(o) for o in d.get("sweep_offsets_px", ()))
         d["sweep_factors"] = tuple(d.get("sweep_factors", ()))
+        d["uncertainty"] = bool(d.get("uncertainty", False))
+        d["input_norm"] = d.get("input_norm", "none")
         return cls(**d)
 
 
@@ -185,7 +213,7 @@ class MicrolensDepthNet(nn.Module):
             nn.ReLU(inplace=True),
         )
         dec_in = list(reversed(w))  # e.g. 96, 64, 64, 32, 32
-        dec_out = dec_in[1:] + [1]
+        dec_out = dec_in[1:] + [config.out_channels]
         layers = []
         for i, s in enumerate(reversed(_STRIDES)):
             src, dst = sizes[len(_STRIDES) - i], sizes[len(_STRIDES) - i - 1]
@@ -194,8 +222,12 @@ class MicrolensDepthNet(nn.Module):
         self.decoder = nn.Sequential(*layers)
 
     def _encode(self, x: torch.Tensor) -> torch.Tensor:
-        if self.sweep is not None:
-            x = torch.cat([x, self.sweep(x)], dim=1)
+        cost = self.sweep(x) if self.sweep is not None else None  # reads the raw [0, 1] stack
+        if self.config.input_norm == "stack":
+            mean = x.mean(dim=(1, 2, 3), keepdim=True)
+            x = (x - mean) / (x.std(dim=(1, 2, 3), keepdim=True) + STACK_NORM_EPS)
+        if cost is not None:
+            x = torch.cat([x, cost], dim=1)
         if self.config.parallel_encoders == "none":
             return self.encoder(x)
         crops = x.unflatten(1, (self.config.n_members, 3))
@@ -206,7 +238,8 @@ class MicrolensDepthNet(nn.Module):
         return torch.cat(feats, dim=1)
 
     def forward_normalised(self, x: torch.Tensor) -> torch.Tensor:
-        """Normalised prediction ``t`` of shape ``(N, 1, S, S)`` (what the loss sees)."""
+        """Normalised prediction ``(N, C, S, S)`` (what the loss sees): channel 0 is ``t``;
+        with ``uncertainty``, channel 1 is the log Laplace scale of ``t``."""
         f = self._encode(x).flatten(1)
         f = self.mlp(f).view(-1, self.config.widths[-1], self.bottom, self.bottom)
         return self.decoder(f)
@@ -221,14 +254,35 @@ class MicrolensDepthNet(nn.Module):
             return 1.0 / u.clamp_min(1e-3)  # 1e-3 /m = 1 km: beyond any plenoptic range
         return u
 
+    def relative_uncertainty(self, t: torch.Tensor, log_scale: torch.Tensor) -> torch.Tensor:
+        """Expected absolute relative depth error ``E|dz| / z`` from a normalised prediction
+        ``t`` and its log Laplace scale (first order in the scale)."""
+        c = self.config
+        b = torch.exp(log_scale.clamp(LOG_SCALE_MIN, LOG_SCALE_MAX)) * c.target_std
+        if c.depth_space == "log":
+            return b
+        z = self.to_depth(t)
+        if c.depth_space == "inverse":
+            return b * z  # dz / z = z d(1/z)
+        return b / z.clamp_min(1e-6)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Depth map in metres, ``(N, 1, S, S)``."""
-        return self.to_depth(self.forward_normalised(x))
+        return self.to_depth(self.forward_normalised(x)[:, :1])
 
     def centre_depth(self, x: torch.Tensor) -> torch.Tensor:
         """Sparse depth of each stack's centre lens, ``(N,)`` metres."""
+        return self.centre_prediction(x)[0]
+
+    def centre_prediction(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Centre-lens depth ``(N,)`` metres and, with ``uncertainty``, its relative
+        uncertainty ``(N,)`` (:meth:`relative_uncertainty`); None without."""
         c = self.config.size // 2
-        return self.forward(x)[:, 0, c, c]
+        out = self.forward_normalised(x)[:, :, c, c]
+        z = self.to_depth(out[:, 0])
+        if not self.config.uncertainty:
+            return z, None
+        return z, self.relative_uncertainty(out[:, 0], out[:, 1])
 
 
 def to_target_space(z: torch.Tensor, space: DepthSpace) -> torch.Tensor:
@@ -287,10 +341,36 @@ def describe(model: MicrolensDepthNet) -> dict[str, Any]:
 
 
 def init_output_bias(model: MicrolensDepthNet) -> None:
-    """Start near the mean training depth: a small last layer and a zero bias."""
+    """Start near the mean training depth (a small last layer and a zero bias) and, with an
+    uncertainty channel, at a moderate scale everywhere."""
     last = model.decoder[-1]
     assert isinstance(last, nn.ConvTranspose2d)
     with torch.no_grad():
         last.weight.mul_(0.1)
         if last.bias is not None:
             last.bias.zero_()
+            if model.config.uncertainty:
+                last.weight[:, 1:].zero_()
+                last.bias[1:] = math.log(INITIAL_SCALE)
+
+
+def with_uncertainty(model: MicrolensDepthNet) -> MicrolensDepthNet:
+    """A copy of a trained depth-only network with a fresh uncertainty channel.
+
+    Every weight is kept; the new channel starts at :data:`INITIAL_SCALE` everywhere, so the
+    depth output is unchanged and fine-tuning with the Laplace loss only has to learn the scale.
+    """
+    if model.config.uncertainty:
+        return model
+    out = MicrolensDepthNet(replace(model.config, uncertainty=True))
+    init_output_bias(out)
+    state = out.state_dict()
+    for key, value in model.state_dict().items():
+        if state[key].shape == value.shape:
+            state[key] = value.clone()
+        elif value.ndim == 1:  # the last layer's bias (channels first)
+            state[key][:1] = value
+        else:  # the last layer's weight, (in, out, kh, kw): the depth channel
+            state[key][:, :1] = value
+    out.load_state_dict(state)
+    return out.to(next(model.parameters()).device)

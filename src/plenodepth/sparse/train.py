@@ -32,9 +32,15 @@ from ..errors import PlenodepthError
 from ..metrics import METRIC_KEYS, depth_metrics
 from ..stacks.dataset import gather_batch
 from .checkpoint import load_checkpoint, load_model, save_checkpoint, save_model
-from .inference import predict_stacks
-from .losses import LossName, masked_loss
-from .model import MicrolensDepthNet, ModelConfig, init_output_bias, to_target_space
+from .inference import predict_stacks_with_uncertainty
+from .losses import UNCERTAINTY_LOSSES, LossName, laplace_nll, masked_loss
+from .model import (
+    MicrolensDepthNet,
+    ModelConfig,
+    init_output_bias,
+    to_target_space,
+    with_uncertainty,
+)
 
 
 @dataclass(frozen=True)
@@ -137,11 +143,14 @@ def _loss(
     m: torch.Tensor,
     cfg: TrainConfig,
 ) -> torch.Tensor:
-    t = model(x)  # normalised output, through DDP when distributed
+    out = model(x)  # normalised output, through DDP when distributed
+    t = out[:, :1]
     if cfg.loss_space == "metres":
         return masked_loss(net.to_depth(t), y, m, cfg.loss)
     c = net.config
     y_t = (to_target_space(y, c.depth_space) - c.target_mean) / c.target_std
+    if cfg.loss in UNCERTAINTY_LOSSES:
+        return laplace_nll(t, out[:, 1:2], y_t, m)
     return masked_loss(t, y_t, m, cfg.loss)
 
 
@@ -162,10 +171,40 @@ def evaluate_arrays(
     device: torch.device,
     batch_size: int = 1024,
 ) -> dict[str, float]:
-    """The paper's metrics of the centre-pixel depth on a split (plus the point count)."""
-    pred = predict_stacks(model, arrays["stacks"], batch_size=batch_size, device=str(device))
-    m = depth_metrics(pred, np.asarray(arrays["centre_depth"]))
-    return {key: m[key] for key in ("n", *METRIC_KEYS)}
+    """The paper's metrics of the centre-pixel depth on a split (plus the point count) and,
+    for a network with an uncertainty channel, ``uncertainty_filter``: coverage and metrics of
+    the lenses kept at each threshold of :data:`UNCERTAINTY_TABLE_THRESHOLDS`."""
+    pred, unc = predict_stacks_with_uncertainty(
+        model, arrays["stacks"], batch_size=batch_size, device=str(device)
+    )
+    gt = np.asarray(arrays["centre_depth"])
+    m = depth_metrics(pred, gt)
+    out: dict[str, Any] = {key: m[key] for key in ("n", *METRIC_KEYS)}
+    if unc is not None:
+        out["uncertainty_filter"] = uncertainty_table(pred, unc, gt)
+    return out
+
+
+#: Relative-uncertainty thresholds the model card reports validation coverage and error at.
+UNCERTAINTY_TABLE_THRESHOLDS = (0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3)
+
+
+def uncertainty_table(
+    z: np.ndarray, uncertainty: np.ndarray, gt: np.ndarray
+) -> list[dict[str, float]]:
+    """Coverage, MARE and delta1 of the points with ``uncertainty <= threshold``."""
+    valid = np.isfinite(gt) & (gt > 0)
+    rows = []
+    for thr in UNCERTAINTY_TABLE_THRESHOLDS:
+        keep = valid & (uncertainty <= thr)
+        m = depth_metrics(z, gt, mask=keep) if keep.any() else None
+        rows.append({
+            "max_uncertainty": thr,
+            "coverage": float(keep.sum() / max(valid.sum(), 1)),
+            "mare": m["mare"] if m else float("nan"),
+            "delta1": m["delta1"] if m else float("nan"),
+        })  # fmt: skip
+    return rows
 
 
 def train(
@@ -234,14 +273,26 @@ def train(
                 f"{config.init}: model reads rings={init_net.config.rings} but {dataset} has "
                 f"rings={info.get('rings')}"
             )
+        if config.loss in UNCERTAINTY_LOSSES:
+            init_net = with_uncertainty(init_net)
+        elif init_net.config.uncertainty:
+            raise PlenodepthError(
+                f"{config.init}: the model has an uncertainty channel; fine-tune it with "
+                "--loss laplace-nll so that channel keeps learning"
+            )
         cfg = replace(config, model=init_net.config)
         init_state = init_net.state_dict()
     else:
         mean, std = target_stats(train_arr["centre_depth"], config.model.depth_space)
-        cfg = replace(config, model=replace(config.model, target_mean=mean, target_std=std))
+        cfg = replace(config, model=replace(
+            config.model, target_mean=mean, target_std=std,
+            uncertainty=config.loss in UNCERTAINTY_LOSSES,
+        ))  # fmt: skip
         if cfg.model.front_end == "sweep" and not cfg.model.sweep_factors:
             cfg = replace(cfg, model=_with_sweep_geometry(cfg.model, calibrations, dataset))
 
+    if cfg.loss in UNCERTAINTY_LOSSES and cfg.loss_space != "model":
+        raise PlenodepthError(f"--loss {cfg.loss} is computed in the model's depth space only")
     torch.manual_seed(cfg.seed)
     net = MicrolensDepthNet(cfg.model)
     init_output_bias(net)
