@@ -3,7 +3,9 @@
 Renders ``--captures`` r5-like scenes with seeds never used for training (``--seed``, default
 90000 + i), runs both sparse methods, and prints ONE JSON line with pooled metrics over the
 texture-filtered lenses (and over all lenses), plus RMSE binned by ground-truth depth next to the
-camera's 0.1 px disparity yardstick. Usage:
+camera's 0.1 px disparity yardstick. For a network with an uncertainty channel it also prints the
+coverage / accuracy curve over uncertainty thresholds, and both methods at matched coverage (the
+network's most certain lenses, as many as the geometric filter keeps). Usage:
 ``python benchmarks/eval_sparse.py [--captures 6] [--size 512 512] [--samples 16] [--model M]``
 (``--model``: a ``model.safetensors`` to score instead of the shipped weights).
 """
@@ -20,6 +22,7 @@ from plenodepth.metrics import depth_metrics
 from plenodepth.simulate import Scene, render_capture
 from plenodepth.simulate.dataset import resolve_camera
 from plenodepth.sparse.inference import predict, resolve_model
+from plenodepth.sparse.train import UNCERTAINTY_TABLE_THRESHOLDS
 
 BINS_M = (0.3, 0.5, 0.8, 1.2, 2.0)
 KEYS = ("n", "mare", "rmse_cm", "delta1", "bpr")
@@ -51,10 +54,13 @@ def main() -> None:
         methods = (("network", predict(cap, model)), ("geometric", geometric_sparse_depth(cap)))
         for name, sparse in methods:
             g = sparse.gt_at(cap.depth_gt)
-            d = pooled.setdefault(name, {"z": [], "g": [], "k": []})
+            d = pooled.setdefault(name, {"z": [], "g": [], "k": [], "u": [], "t": []})
             d["z"].append(sparse.z_m)
             d["g"].append(g)
             d["k"].append(sparse.kept)
+            d["t"].append(sparse.texture >= sparse.info.get("texture_threshold", 0.0))
+            if sparse.uncertainty is not None:
+                d["u"].append(sparse.uncertainty)
     out: dict[str, object] = {
         "captures": args.captures, "size": list(args.size), "samples": args.samples,
         "seeds": [args.seed, args.seed + args.captures - 1], "model": args.model or "shipped",
@@ -69,6 +75,25 @@ def main() -> None:
             "kept_fraction": float(np.mean(k)),
             "rmse_by_depth_kept": binned_rmse(z[k], g[k]),
         }
+    net, geo = pooled["network"], pooled["geometric"]
+    if net["u"]:
+        z, g, u = (np.concatenate(net[c]) for c in ("z", "g", "u"))
+        tex_ok = np.concatenate(net["t"])  # the texture filter alone
+        out["network"]["uncertainty_curve"] = []
+        for thr in UNCERTAINTY_TABLE_THRESHOLDS:
+            keep = tex_ok & (u <= thr) & np.isfinite(g)
+            m = depth_metrics(z, g, mask=keep) if keep.any() else None
+            out["network"]["uncertainty_curve"].append({
+                "max_uncertainty": thr, "coverage": float(keep.mean()),
+                **({key: m[key] for key in KEYS} if m else {}),
+            })  # fmt: skip
+        # Matched coverage: the network's most certain lenses, as many as geometric keeps.
+        n_geo = int(np.concatenate(geo["k"]).sum())
+        order = np.argsort(np.where(np.isfinite(g), u, np.inf))[:n_geo]
+        keep = np.zeros(len(z), bool)
+        keep[order] = True
+        m = depth_metrics(z, g, mask=keep)
+        out["network"]["matched_to_geometric_coverage"] = {key: m[key] for key in KEYS}
     out["yardstick_0p1px_cm"] = [
         {"z_m": z, "err_cm": float(cam.depth_error_from_disparity_error(z) * 100)}
         for z in (0.4, 0.65, 1.0, 1.6)

@@ -322,3 +322,24 @@ def test_stack_input_norm_ignores_exposure() -> None:
     torch.testing.assert_close(encoder_input(plain, x), x)  # the paper's input, untouched
     with pytest.raises(ValueError, match="input_norm"):
         ModelConfig.preset("tiny", input_norm="batch")
+
+
+def test_card_filter_is_the_loosest_threshold_reaching_the_delta1_target() -> None:
+    from plenodepth.sparse.train import calibrated_max_uncertainty, uncertainty_table
+
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(0.3, 2.0, 4000)
+    u = rng.uniform(0.0, 0.4, 4000)
+    # Errors grow with the stated uncertainty: a calibrated network.
+    z = gt * np.exp(rng.laplace(0.0, u))
+    table = uncertainty_table(z, u, gt)
+    coverage = [r["coverage"] for r in table]
+    assert coverage == sorted(coverage)
+    np.testing.assert_allclose(coverage, np.clip(np.array([r["max_uncertainty"] for r in table])
+                                                 / 0.4, 0, 1), atol=0.03)  # fmt: skip
+    limit = calibrated_max_uncertainty(table)
+    chosen = next(r for r in table if r["max_uncertainty"] == limit)
+    assert chosen["delta1"] >= 0.95
+    looser = [r for r in table if r["max_uncertainty"] > limit]
+    assert all(r["delta1"] < 0.95 for r in looser)
+    assert looser  # this set has looser thresholds that miss the target

@@ -189,6 +189,23 @@ def evaluate_arrays(
 UNCERTAINTY_TABLE_THRESHOLDS = (0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3)
 
 
+#: Validation delta1 the default uncertainty filter of a model card aims for.
+KEPT_DELTA1_TARGET = 0.95
+
+
+def calibrated_max_uncertainty(table: list[dict[str, float]]) -> float:
+    """The model card's default filter: the loosest threshold of ``table`` (validation rows
+    of :func:`uncertainty_table`) whose kept lenses reach :data:`KEPT_DELTA1_TARGET`, or the
+    strictest one with any lenses when none does."""
+    from .inference import DEFAULT_MAX_UNCERTAINTY
+
+    rows = [r for r in table if r["coverage"] > 0 and np.isfinite(r["delta1"])]
+    good = [r["max_uncertainty"] for r in rows if r["delta1"] >= KEPT_DELTA1_TARGET]
+    if good:
+        return float(max(good))
+    return float(rows[0]["max_uncertainty"]) if rows else DEFAULT_MAX_UNCERTAINTY
+
+
 def uncertainty_table(
     z: np.ndarray, uncertainty: np.ndarray, gt: np.ndarray
 ) -> list[dict[str, float]]:
@@ -368,6 +385,8 @@ def train(
         if val["mare"] < best["mare"]:
             best = {"mare": val["mare"], "epoch": epoch + 1, **val}
             card = _card(cfg, info, camera, dataset, command, best)
+            if "uncertainty_filter" in val:
+                card["max_uncertainty"] = calibrated_max_uncertainty(val["uncertainty_filter"])
             save_model(net, out / "model.safetensors", card)
         _write_metrics(out, history)
         save_checkpoint(ckpt_path, net, opt, {"epoch": epoch, "best": best, "history": history,
