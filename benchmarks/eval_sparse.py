@@ -7,7 +7,9 @@ camera's 0.1 px disparity yardstick. For a network with an uncertainty channel i
 coverage / accuracy curve over uncertainty thresholds, and both methods at matched coverage (the
 network's most certain lenses, as many as the geometric filter keeps). Usage:
 ``python benchmarks/eval_sparse.py [--captures 6] [--size 512 512] [--samples 16] [--model M]``
-(``--model``: a ``model.safetensors`` to score instead of the shipped weights).
+(``--model``: a ``model.safetensors`` to score instead of the shipped weights; ``--figure PNG``:
+MARE against the kept fraction of lenses for each method's confidence, the network's predicted
+uncertainty or texture and the geometric matcher's score).
 """
 
 from __future__ import annotations
@@ -17,8 +19,10 @@ import json
 
 import numpy as np
 
+from plenodepth.evaluation.figures import sparsification_png
 from plenodepth.geometric import geometric_sparse_depth
-from plenodepth.metrics import depth_metrics
+from plenodepth.io import atomic_write_bytes
+from plenodepth.metrics import depth_metrics, sparsification_curve
 from plenodepth.simulate import Scene, render_capture
 from plenodepth.simulate.dataset import resolve_camera
 from plenodepth.sparse.inference import predict, resolve_model
@@ -44,6 +48,7 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=16)
     ap.add_argument("--seed", type=int, default=90000)
     ap.add_argument("--model", default=None, help="model.safetensors (default: shipped)")
+    ap.add_argument("--figure", default=None, help="write the sparsification plot here (PNG)")
     args = ap.parse_args()
     cam = resolve_camera("r5-like", args.size)
     model = resolve_model(args.model)
@@ -54,13 +59,16 @@ def main() -> None:
         methods = (("network", predict(cap, model)), ("geometric", geometric_sparse_depth(cap)))
         for name, sparse in methods:
             g = sparse.gt_at(cap.depth_gt)
-            d = pooled.setdefault(name, {"z": [], "g": [], "k": [], "u": [], "t": []})
+            d = pooled.setdefault(name, {"z": [], "g": [], "k": [], "u": [], "t": [], "c": []})
             d["z"].append(sparse.z_m)
             d["g"].append(g)
             d["k"].append(sparse.kept)
             d["t"].append(sparse.texture >= sparse.info.get("texture_threshold", 0.0))
             if sparse.uncertainty is not None:
                 d["u"].append(sparse.uncertainty)
+            # Confidence used to rank the lenses: predicted uncertainty, else the score.
+            conf = sparse.score if sparse.uncertainty is None else -sparse.uncertainty
+            d["c"].append(conf if conf is not None else sparse.texture)
     out: dict[str, object] = {
         "captures": args.captures, "size": list(args.size), "samples": args.samples,
         "seeds": [args.seed, args.seed + args.captures - 1], "model": args.model or "shipped",
@@ -74,6 +82,7 @@ def main() -> None:
             "all": {key: every[key] for key in KEYS},
             "kept_fraction": float(np.mean(k)),
             "rmse_by_depth_kept": binned_rmse(z[k], g[k]),
+            "sparsification": sparsification_curve(z, g, np.concatenate(d["c"])),
         }
     net, geo = pooled["network"], pooled["geometric"]
     if net["u"]:
@@ -98,6 +107,13 @@ def main() -> None:
         {"z_m": z, "err_cm": float(cam.depth_error_from_disparity_error(z) * 100)}
         for z in (0.4, 0.65, 1.0, 1.6)
     ]
+    if args.figure:
+        curves = {
+            f"{name} ({'predicted uncertainty' if pooled[name]['u'] else 'score'})":
+                out[name]["sparsification"]  # type: ignore[index]
+            for name in pooled
+        }  # fmt: skip
+        atomic_write_bytes(args.figure, sparsification_png(curves))
     print(json.dumps(out))
 
 

@@ -288,3 +288,17 @@ def test_format_table_nan_and_single_row() -> None:
 
     one = format_table({"only": depth_metrics(PRED, GT)}, keys=("rmse_cm", "mare"))
     assert one.splitlines()[2] == "| only | 58.02 | 11.67 |"  # 0.116667 -> 11.67 %
+
+
+def test_sparsification_curve_keeps_the_most_confident_points() -> None:
+    from plenodepth.metrics import sparsification_curve
+
+    gt = np.ones(10)
+    pred = gt * (1 + np.arange(10) / 10)  # relative errors 0.0, 0.1, ..., 0.9
+    pred[3] = np.nan  # no prediction: never ranked
+    conf = -np.arange(10.0)  # the most confident points are the most accurate
+    rows = sparsification_curve(pred, gt, conf, fractions=(1 / 3, 1.0))
+    assert rows[0]["n"] == 3 and rows[0]["mare"] == pytest.approx(0.1)  # 0, 0.1, 0.2
+    assert rows[1]["n"] == 9 and rows[1]["mare"] == pytest.approx((4.5 - 0.3) / 9)
+    flipped = sparsification_curve(pred, gt, -conf, fractions=(1 / 3,))
+    assert flipped[0]["mare"] == pytest.approx(0.8)  # 0.9, 0.8, 0.7

@@ -176,6 +176,29 @@ def depth_metrics(
     return _metrics_from_points(p, g, n_missing, bpr_threshold)
 
 
+def sparsification_curve(
+    pred: ArrayLike,
+    gt: ArrayLike,
+    confidence: ArrayLike,
+    fractions: Sequence[float] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0),
+) -> list[dict[str, float]]:
+    """Metrics of the most confident points at each kept fraction (higher ``confidence`` first).
+
+    Fractions are of the points with a usable prediction and valid ground truth, so methods that
+    keep different sets compare at equal coverage: the way to rank confidence measures.
+    """
+    p, g, c = (np.asarray(a, dtype=np.float64).ravel() for a in (pred, gt, confidence))
+    ok = np.isfinite(p) & (p > 0) & np.isfinite(g) & (g > 0) & np.isfinite(c)
+    order = np.flatnonzero(ok)[np.argsort(-c[ok], kind="stable")]
+    rows = []
+    for f in fractions:
+        top = order[: max(1, int(round(f * len(order))))] if len(order) else order
+        m = _metrics_from_points(p[top], g[top], 0, DEFAULT_BPR_THRESHOLD)
+        rows.append({"fraction": float(f), **{k: m[k] for k in ("n", "mare", "rmse_cm",
+                                                                "delta1", "bpr")}})  # fmt: skip
+    return rows
+
+
 class AggregateMetrics(TypedDict):
     """Result of :func:`aggregate_metrics`; see its docstring for what each view means."""
 

@@ -133,3 +133,23 @@ def error_vs_depth_png(
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, loc="best")
     return _png(fig)
+
+
+def sparsification_png(
+    curves: Mapping[str, Sequence[Mapping[str, float]]],
+    title: str = "Error of the most confident lenses",
+) -> bytes:
+    """MARE (%) against the kept fraction of lenses, one line per confidence measure (rows of
+    :func:`plenodepth.metrics.sparsification_curve`)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    for label, rows in curves.items():
+        ax.plot([100 * r["fraction"] for r in rows], [100 * r["mare"] for r in rows],
+                marker="o", ms=3, label=label)  # fmt: skip
+    ax.set_xlabel("lenses kept, most confident first (%)")
+    ax.set_ylabel("MARE (%)")
+    ax.set_ylim(bottom=0)
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    return _png(fig)
