@@ -8,10 +8,10 @@ from pathlib import Path
 HELP = "dense metric depth from one plenoptic capture (folder or raw image)"
 DESCRIPTION = """\
 Run the single-shot pipeline on one capture: flower stacks -> sparse metric depth (network or
-geometric) -> texture filter -> natural image -> relative prior -> robust alignment in inverse
-depth -> dense metric depth.
+geometric) -> texture (and uncertainty) filter -> natural image -> relative prior -> robust
+alignment in inverse depth -> dense metric depth.
 
-Writes into OUT_DIR: sparse.csv (x, y, z_m, texture, kept), depth.npy (float32 metres),
+Writes into OUT_DIR: sparse.csv (x, y, z_m, texture, kept[, uncertainty]), depth.npy (metres),
 depth.png (16-bit millimetres), depth_preview.png (colour map with a scale bar),
 sparse_preview.png, natural.png, points.ply (coloured point cloud, metres, camera frame) and
 report.json (timings, counts, alignment, and the paper's metrics when the capture has ground
@@ -97,7 +97,8 @@ def format_summary(result) -> str:  # noqa: ANN001 - PipelineResult
     """A short text table: counts, accuracy (when ground truth exists) and stage times."""
     s = result.sparse
     lines = [
-        f"sparse ({s.method}): {len(s)} lenses, {s.n_kept} kept by the texture filter; "
+        f"sparse ({s.method}): {len(s)} lenses, {s.n_kept} kept by the "
+        f"{'texture and uncertainty filters' if s.uncertainty is not None else 'texture filter'}; "
         f"prior: {result.prior_name}; alignment: {result.alignment.get('method')}"
     ]
     if result.metrics:
