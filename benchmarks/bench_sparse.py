@@ -1,8 +1,9 @@
 """Microlens Depth Network inference speed: stacks per second on this machine.
 
 Prints ONE JSON line: for each preset, stacks/s at the best of several batch sizes (inference
-mode, float32, the shipped model's widths for "cpu", and "cpu+sweep" with the plane-sweep front
-end), parameters, MFLOPs per stack and the paper's
+mode, float32, the shipped model's widths for "cpu", "shipped" the shipped weights themselves
+(per-stack input standardisation and the uncertainty channel included), and "cpu+sweep" with the
+plane-sweep front end), parameters, MFLOPs per stack and the paper's
 V100 figure (84,650 stacks in 10.54 min = 134 stacks/s) for scale.
 Usage: ``python benchmarks/bench_sparse.py [--stacks 8192] [--threads N] [--device cpu|cuda]``.
 """
@@ -17,6 +18,7 @@ import torch
 
 from plenodepth.grid import MicrolensGrid
 from plenodepth.optics import Camera
+from plenodepth.sparse.inference import resolve_model
 from plenodepth.sparse.model import MicrolensDepthNet, ModelConfig, describe
 from plenodepth.sparse.sweep_features import sweep_geometry
 
@@ -26,13 +28,13 @@ PAPER_STACKS_PER_S = 84650 / (10.54 * 60)
 def stacks_per_s(net: MicrolensDepthNet, x: torch.Tensor, batch: int, repeats: int = 3) -> float:
     best = float("inf")
     with torch.inference_mode():
-        net.centre_depth(x[:batch])  # warm-up (oneDNN picks kernels per shape)
+        net.centre_prediction(x[:batch])  # warm-up (oneDNN picks kernels per shape)
         for _ in range(repeats):
             if x.is_cuda:
                 torch.cuda.synchronize()
             t = time.perf_counter()
             for s in range(0, len(x), batch):
-                net.centre_depth(x[s : s + batch])
+                net.centre_prediction(x[s : s + batch])  # depth and, if any, uncertainty
             if x.is_cuda:
                 torch.cuda.synchronize()
             best = min(best, time.perf_counter() - t)
@@ -54,6 +56,7 @@ def main() -> None:
     offsets, factors = sweep_geometry(grid, Camera.preset("r5-like"), 1, 24)
     configs = {
         "cpu": ModelConfig.preset("cpu"),
+        "shipped": resolve_model(None)[0].config,
         "paper": ModelConfig.preset("paper"),
         # The plane-sweep front end (beyond the paper) on the cpu widths.
         "cpu+sweep": ModelConfig.preset("cpu", front_end="sweep", sweep_offsets_px=offsets,

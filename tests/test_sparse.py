@@ -172,11 +172,11 @@ def test_safetensors_round_trip_and_checks(tmp_path: Path) -> None:
 def test_shipped_weights_on_unseen_captures() -> None:
     """The shipped model on three scenes whose seeds no training capture used.
 
-    Stated bound (see docs/results for the held-out figures): the shipped CPU model is far from
-    the paper's accuracy, so this checks what it does reach. Pooled over the textured lenses of
-    the three scenes (measured: MARE 15.6 %, delta1 80.5 %, 0.32x the constant predictor's MARE)
-    it must halve the error of the best constant predictor (the training set's median depth),
-    stay under 22 % MARE and be within a factor 1.25 of the truth on more than 70 % of points.
+    Stated bound (see docs/results for the held-out figures): pooled over the lenses kept by the
+    texture and uncertainty filters of the three scenes (measured: 395 of 609 lenses kept, MARE
+    5.3 %, delta1 97.7 %, 0.11x the constant predictor's MARE) it must keep more than 250 lenses,
+    stay under 8 % MARE, be within a factor 1.25 of the truth on more than 93 % of them and cut
+    the error of the best constant predictor (the training set's median depth) by 4x.
     """
     from plenodepth.metrics import depth_metrics
     from plenodepth.simulate import Scene, render_capture
@@ -195,10 +195,10 @@ def test_shipped_weights_on_unseen_captures() -> None:
     ours = depth_metrics(zz, gg)
     typical = float(np.exp(card["normalisation"]["target_mean"]))
     constant = depth_metrics(np.full_like(zz, typical), gg)
-    assert ours["n"] > 300
-    assert ours["mare"] < 0.5 * constant["mare"], (ours["mare"], constant["mare"])
-    assert ours["mare"] < 0.22, ours["mare"]
-    assert ours["delta1"] > 0.7, ours["delta1"]
+    assert ours["n"] > 250
+    assert ours["mare"] < 0.25 * constant["mare"], (ours["mare"], constant["mare"])
+    assert ours["mare"] < 0.08, ours["mare"]
+    assert ours["delta1"] > 0.93, ours["delta1"]
 
 
 def test_distributed_training_with_torchrun(tiny_dataset: Path, tmp_path: Path) -> None:
@@ -343,3 +343,24 @@ def test_card_filter_is_the_loosest_threshold_reaching_the_delta1_target() -> No
     looser = [r for r in table if r["max_uncertainty"] > limit]
     assert all(r["delta1"] < 0.95 for r in looser)
     assert looser  # this set has looser thresholds that miss the target
+
+
+def test_uncertainty_filter_keeps_a_minimum_of_the_most_certain_lenses(tmp_path: Path) -> None:
+    from plenodepth.capture import load_capture
+    from plenodepth.sparse.inference import MIN_KEPT_LENSES, sparse_from_batch
+    from plenodepth.sparse.model import with_uncertainty
+    from plenodepth.stacks import capture_stacks
+
+    cap = load_capture(_captures(tmp_path, 1, size=(320, 288)) / "cap0")
+    batch = capture_stacks(cap, rings=1, size=23)
+    torch.manual_seed(0)
+    net = with_uncertainty(MicrolensDepthNet(ModelConfig.preset("tiny"))).eval()
+    with torch.no_grad():  # make the untrained scale vary from lens to lens
+        net.decoder[-1].weight[:, 1].normal_(0.0, 1.0)
+    assert len(batch.stacks) > MIN_KEPT_LENSES
+    with pytest.warns(UserWarning, match="most certain"):
+        sparse = sparse_from_batch(net, {}, batch, texture_threshold=0.0, max_uncertainty=1e-6)
+    assert sparse.n_kept == MIN_KEPT_LENSES
+    worst_kept = sparse.uncertainty[sparse.kept].max()
+    assert np.unique(sparse.uncertainty).size > MIN_KEPT_LENSES
+    assert (sparse.uncertainty[~sparse.kept] >= worst_kept).all()

@@ -174,7 +174,10 @@ def run_pipeline(capture: Capture, config: PipelineConfig | None = None) -> Pipe
     timings: dict[str, float] = {}
     notes: list[str] = []
     t0 = time.perf_counter()
-    sparse, image = sparse_stage(capture, config, timings)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sparse, image = sparse_stage(capture, config, timings)
+    notes += [str(w.message) for w in caught]
     with _timed(timings, "natural"):
         natural = natural_stage(capture, image, sparse)
     with _timed(timings, "prior"):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -113,6 +114,10 @@ def predict_stacks_with_uncertainty(
 #: Default relative-uncertainty limit of the sparse filter for networks that predict it:
 #: keep the lenses whose expected absolute depth error is at most 10 %.
 DEFAULT_MAX_UNCERTAINTY = 0.10
+#: The uncertainty filter never leaves fewer lenses than this (of those passing the texture
+#: filter): the dense stage needs points to align to, and on a tiny or very noisy capture the
+#: most certain few are still the best evidence there is.
+MIN_KEPT_LENSES = 16
 
 
 def sparse_from_batch(
@@ -128,7 +133,8 @@ def sparse_from_batch(
 
     ``kept`` is the texture filter's verdict and, for a network with an uncertainty channel,
     also ``uncertainty <= max_uncertainty`` (default: the model card's, else
-    :data:`DEFAULT_MAX_UNCERTAINTY`; ``inf`` turns it off).
+    :data:`DEFAULT_MAX_UNCERTAINTY`; ``inf`` turns it off). Should that leave fewer than
+    :data:`MIN_KEPT_LENSES`, the most certain textured lenses are kept instead, with a warning.
     """
     from ..stacks import DEFAULT_TEXTURE_THRESHOLD
 
@@ -144,7 +150,20 @@ def sparse_from_batch(
         limit = max_uncertainty
         if limit is None:
             limit = float(card.get("max_uncertainty", DEFAULT_MAX_UNCERTAINTY))
-        kept &= unc <= limit
+        certain = kept & (unc <= limit)
+        if certain.sum() < min(MIN_KEPT_LENSES, kept.sum()):
+            n_keep = min(MIN_KEPT_LENSES, int(kept.sum()))
+            order = np.flatnonzero(kept)[np.argsort(unc[kept], kind="stable")[:n_keep]]
+            certain = np.zeros_like(kept)
+            certain[order] = True
+            warnings.warn(
+                f"only {int((kept & (unc <= limit)).sum())} lenses are within the uncertainty "
+                f"limit {limit:g}; kept the {n_keep} most certain instead (their predicted "
+                f"error reaches {float(unc[order].max()):.2f}); pass --max-uncertainty to "
+                "choose the limit yourself",
+                stacklevel=2,
+            )
+        kept = certain
         info["max_uncertainty"] = limit
         score = (1.0 / (1.0 + unc)).astype(np.float32)
     return SparseDepth(

@@ -224,8 +224,8 @@ class MicrolensDepthNet(nn.Module):
     def _encode(self, x: torch.Tensor) -> torch.Tensor:
         cost = self.sweep(x) if self.sweep is not None else None  # reads the raw [0, 1] stack
         if self.config.input_norm == "stack":
-            mean = x.mean(dim=(1, 2, 3), keepdim=True)
-            x = (x - mean) / (x.std(dim=(1, 2, 3), keepdim=True) + STACK_NORM_EPS)
+            std, mean = torch.std_mean(x, dim=(1, 2, 3), keepdim=True)
+            x = (x - mean) / (std + STACK_NORM_EPS)
         if cost is not None:
             x = torch.cat([x, cost], dim=1)
         if self.config.parallel_encoders == "none":
