@@ -269,6 +269,7 @@ def test_mini_benchmark_end_to_end(tmp_path: Path) -> None:
         "flower stack rings 0",
         "parallel encoders",
         "weighted-mask",
+        "paper's recipe",
         "RANSAC",
         "shipped weights",
         "needs GT scale",
@@ -276,7 +277,8 @@ def test_mini_benchmark_end_to_end(tmp_path: Path) -> None:
         assert text in md, text
     data = json.loads((out / "results.json").read_text())
     methods = data["evaluation"]["methods"]
-    assert {"network-rings2", "network-parallel-separate", "dense-local"} <= set(methods)
+    assert {"network-rings2", "network-parallel-separate", "network-paper-recipe",
+            "dense-local"} <= set(methods)  # fmt: skip
     assert data["split"]["test"] == data["evaluation"]["captures"]
     assert not set(data["split"]["test"]) & set(data["split"]["train"])
     assert set(data["split"]["validation_for_model_selection"]) <= set(data["split"]["train"])

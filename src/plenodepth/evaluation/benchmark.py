@@ -44,12 +44,14 @@ _SIMULATE_ARGS = re.compile(r"--scenes\s+(\d+)\s+--seed\s+(\d+)")
 
 @dataclass(frozen=True)
 class Ablation:
-    """One network variant of Table II."""
+    """One network variant of Table II. The defaults are the shipped recipe (Laplace loss with
+    its uncertainty filter, per-stack standardisation); ``paper-recipe`` is the paper's."""
 
     name: str
     rings: int = 1
     parallel_encoders: str = "none"
-    loss: str = "masked-mse"
+    loss: str = "laplace-nll"
+    input_norm: str = "stack"
 
 
 ABLATIONS: dict[str, Ablation] = {
@@ -61,6 +63,7 @@ ABLATIONS: dict[str, Ablation] = {
         Ablation("parallel-shared", parallel_encoders="shared"),
         Ablation("parallel-separate", parallel_encoders="separate"),
         Ablation("weighted-mask", loss="weighted-mask"),
+        Ablation("paper-recipe", loss="masked-mse", input_norm="none"),
     )
 }
 
@@ -160,7 +163,7 @@ PRESETS: dict[str, BenchmarkPreset] = {
         samples=16,
         seed=59059,
         schedule=Schedule(epochs=6, max_batches_per_epoch=300, model_preset="cpu"),
-        ablations=("main", "rings0", "rings2", "parallel-shared", "weighted-mask"),
+        ablations=("main", "rings0", "rings2", "parallel-shared", "weighted-mask", "paper-recipe"),
         jobs=2,
         left_out=(
             "parallel encoders with separate weights (one encoder per micro-image): on this "
@@ -307,8 +310,9 @@ def _train(a: dict[str, Any]) -> float:
     t0 = time.perf_counter()
     s, ab = a["schedule"], a["ablation"]
     model = ModelConfig.preset(
-        s["model_preset"], rings=ab["rings"], parallel_encoders=ab["parallel_encoders"]
-    )
+        s["model_preset"], rings=ab["rings"], parallel_encoders=ab["parallel_encoders"],
+        input_norm=ab["input_norm"],
+    )  # fmt: skip
     cfg = TrainConfig(
         epochs=s["epochs"],
         batch_size=s["batch_size"],

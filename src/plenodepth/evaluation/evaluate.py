@@ -32,6 +32,7 @@ SPARSE_ABLATIONS = (
     "network-parallel-shared",
     "network-parallel-separate",
     "network-weighted-mask",
+    "network-paper-recipe",
 )
 DENSE_ABLATIONS = tuple(f"dense-{a}" for a in ALIGNERS)
 SPARSE_FIGURE = ("random", "geometric", "network", "network-shipped", *SPARSE_ABLATIONS[1:])
@@ -50,7 +51,8 @@ def tables_markdown(result, title: str, preamble: Sequence[str]) -> str:  # noqa
             [n for n in SPARSE_ABLATIONS if n in result.scores]
             + [n for n in DENSE_ABLATIONS if n in result.scores],
             "Sparse rows: Microlens Depth Network variants (flower-stack rings, parallel "
-            "encoders, weighted-mask loss), each trained with the same schedule. Dense rows: "
+            "encoders, weighted-mask loss, the paper's recipe against ours), each trained "
+            "with the same schedule. Dense rows: "
             "the same network points and prior, aligned with each regressor. Losses to the "
             "oracle are not listed here (see Table I).",
             oracle_losses=False,

@@ -350,6 +350,7 @@ MODEL_LABELS: dict[str, str] = {
     "parallel-shared": "parallel encoders (shared weights)",
     "parallel-separate": "parallel encoders (separate weights)",
     "weighted-mask": "weighted-mask loss",
+    "paper-recipe": "paper's recipe (masked MSE, raw stacks, no uncertainty filter)",
 }
 
 ALIGNER_LABELS: dict[str, str] = {
