@@ -325,24 +325,34 @@ def test_stack_input_norm_ignores_exposure() -> None:
 
 
 def test_card_filter_is_the_loosest_threshold_reaching_the_delta1_target() -> None:
-    from plenodepth.sparse.train import calibrated_max_uncertainty, uncertainty_table
+    from plenodepth.sparse.train import (
+        KEPT_COVERAGE_FLOOR,
+        calibrated_max_uncertainty,
+        uncertainty_table,
+    )
 
     rng = np.random.default_rng(0)
     gt = rng.uniform(0.3, 2.0, 4000)
     u = rng.uniform(0.0, 0.4, 4000)
-    # Errors grow with the stated uncertainty: a calibrated network.
-    z = gt * np.exp(rng.laplace(0.0, u))
-    table = uncertainty_table(z, u, gt)
-    coverage = [r["coverage"] for r in table]
-    assert coverage == sorted(coverage)
-    np.testing.assert_allclose(coverage, np.clip(np.array([r["max_uncertainty"] for r in table])
-                                                 / 0.4, 0, 1), atol=0.03)  # fmt: skip
-    limit = calibrated_max_uncertainty(table)
-    chosen = next(r for r in table if r["max_uncertainty"] == limit)
-    assert chosen["delta1"] >= 0.95
-    looser = [r for r in table if r["max_uncertainty"] > limit]
-    assert all(r["delta1"] < 0.95 for r in looser)
-    assert looser  # this set has looser thresholds that miss the target
+    for noise in (1.0, 3.0):  # calibrated errors, then errors 3x larger than stated
+        z = gt * np.exp(rng.laplace(0.0, noise * u))
+        table = uncertainty_table(z, u, gt)
+        coverage = [r["coverage"] for r in table]
+        assert coverage == sorted(coverage)
+        np.testing.assert_allclose(coverage, np.clip(np.array([r["max_uncertainty"] for r in
+                                   table]) / 0.4, 0, 1), atol=0.03)  # fmt: skip
+        limit = calibrated_max_uncertainty(table)
+        chosen = next(r for r in table if r["max_uncertainty"] == limit)
+        assert chosen["coverage"] >= KEPT_COVERAGE_FLOOR
+        stricter = [r for r in table if r["max_uncertainty"] < limit]
+        looser = [r for r in table if r["max_uncertainty"] > limit]
+        assert looser and stricter
+        if chosen["delta1"] >= 0.95:  # the accuracy rule decided: nothing looser reaches it
+            assert all(r["delta1"] < 0.95 for r in looser)
+        else:  # the coverage floor decided: every stricter threshold keeps too few
+            assert all(r["coverage"] < KEPT_COVERAGE_FLOOR for r in stricter)
+    # The poorly calibrated network is the one the floor had to rescue.
+    assert chosen["delta1"] < 0.95
 
 
 def test_uncertainty_filter_keeps_a_minimum_of_the_most_certain_lenses(tmp_path: Path) -> None:

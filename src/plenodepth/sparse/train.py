@@ -191,19 +191,27 @@ UNCERTAINTY_TABLE_THRESHOLDS = (0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3)
 
 #: Validation delta1 the default uncertainty filter of a model card aims for.
 KEPT_DELTA1_TARGET = 0.95
+#: ... but the default never keeps less than this share of the validation lenses: the dense
+#: stage needs points, and a weak network would otherwise keep almost nothing.
+KEPT_COVERAGE_FLOOR = 0.4
 
 
 def calibrated_max_uncertainty(table: list[dict[str, float]]) -> float:
-    """The model card's default filter: the loosest threshold of ``table`` (validation rows
-    of :func:`uncertainty_table`) whose kept lenses reach :data:`KEPT_DELTA1_TARGET`, or the
-    strictest one with any lenses when none does."""
+    """The model card's default filter from validation rows of :func:`uncertainty_table`: the
+    loosest threshold whose kept lenses reach :data:`KEPT_DELTA1_TARGET`, loosened where needed
+    until at least :data:`KEPT_COVERAGE_FLOOR` of the lenses are kept (the loosest threshold
+    of the table if none keeps that many)."""
     from .inference import DEFAULT_MAX_UNCERTAINTY
 
-    rows = [r for r in table if r["coverage"] > 0 and np.isfinite(r["delta1"])]
-    good = [r["max_uncertainty"] for r in rows if r["delta1"] >= KEPT_DELTA1_TARGET]
-    if good:
-        return float(max(good))
-    return float(rows[0]["max_uncertainty"]) if rows else DEFAULT_MAX_UNCERTAINTY
+    if not table:
+        return DEFAULT_MAX_UNCERTAINTY
+    rows = sorted(table, key=lambda r: r["max_uncertainty"])
+    good = [r["max_uncertainty"] for r in rows
+            if r["coverage"] > 0 and np.isfinite(r["delta1"])
+            and r["delta1"] >= KEPT_DELTA1_TARGET]  # fmt: skip
+    enough = [r["max_uncertainty"] for r in rows if r["coverage"] >= KEPT_COVERAGE_FLOOR]
+    floor = enough[0] if enough else rows[-1]["max_uncertainty"]
+    return float(max(max(good, default=0.0), floor))
 
 
 def uncertainty_table(
