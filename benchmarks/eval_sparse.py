@@ -26,7 +26,7 @@ from plenodepth.metrics import depth_metrics, sparsification_curve
 from plenodepth.simulate import Scene, render_capture
 from plenodepth.simulate.dataset import resolve_camera
 from plenodepth.sparse.inference import predict, resolve_model
-from plenodepth.sparse.train import UNCERTAINTY_TABLE_THRESHOLDS
+from plenodepth.sparse.train import uncertainty_table
 
 BINS_M = (0.3, 0.5, 0.8, 1.2, 2.0)
 KEYS = ("n", "mare", "rmse_cm", "delta1", "bpr")
@@ -87,22 +87,13 @@ def main() -> None:
     net, geo = pooled["network"], pooled["geometric"]
     if net["u"]:
         z, g, u = (np.concatenate(net[c]) for c in ("z", "g", "u"))
-        tex_ok = np.concatenate(net["t"])  # the texture filter alone
-        out["network"]["uncertainty_curve"] = []
-        for thr in UNCERTAINTY_TABLE_THRESHOLDS:
-            keep = tex_ok & (u <= thr) & np.isfinite(g)
-            m = depth_metrics(z, g, mask=keep) if keep.any() else None
-            out["network"]["uncertainty_curve"].append({
-                "max_uncertainty": thr, "coverage": float(keep.mean()),
-                **({key: m[key] for key in KEYS} if m else {}),
-            })  # fmt: skip
+        # The texture filter applies at every threshold: lenses it drops never count as kept.
+        textured_u = np.where(np.concatenate(net["t"]), u, np.inf)
+        out["network"]["uncertainty_curve"] = uncertainty_table(z, textured_u, g)
         # Matched coverage: the network's most certain lenses, as many as geometric keeps.
-        n_geo = int(np.concatenate(geo["k"]).sum())
-        order = np.argsort(np.where(np.isfinite(g), u, np.inf))[:n_geo]
-        keep = np.zeros(len(z), bool)
-        keep[order] = True
-        m = depth_metrics(z, g, mask=keep)
-        out["network"]["matched_to_geometric_coverage"] = {key: m[key] for key in KEYS}
+        share = float(np.mean(np.concatenate(geo["k"])))
+        matched = sparsification_curve(z, g, -u, fractions=(share,))[0]
+        out["network"]["matched_to_geometric_coverage"] = {key: matched[key] for key in KEYS}
     out["yardstick_0p1px_cm"] = [
         {"z_m": z, "err_cm": float(cam.depth_error_from_disparity_error(z) * 100)}
         for z in (0.4, 0.65, 1.0, 1.6)

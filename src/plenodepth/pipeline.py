@@ -87,6 +87,15 @@ def sample_map(image: NDArray[np.floating], xy: NDArray[np.floating]) -> NDArray
     return out[0]
 
 
+@contextmanager
+def _noting(notes: list[str]) -> Iterator[None]:
+    """Turn the warnings raised inside into ``notes`` of the run (shown to the user)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        yield
+    notes += [str(w.message) for w in caught]
+
+
 def sparse_stage(
     capture: Capture, config: PipelineConfig, timings: dict[str, float]
 ) -> tuple[SparseDepth, NDArray[np.float32]]:
@@ -174,10 +183,8 @@ def run_pipeline(capture: Capture, config: PipelineConfig | None = None) -> Pipe
     timings: dict[str, float] = {}
     notes: list[str] = []
     t0 = time.perf_counter()
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
+    with _noting(notes):
         sparse, image = sparse_stage(capture, config, timings)
-    notes += [str(w.message) for w in caught]
     with _timed(timings, "natural"):
         natural = natural_stage(capture, image, sparse)
     with _timed(timings, "prior"):
@@ -187,12 +194,10 @@ def run_pipeline(capture: Capture, config: PipelineConfig | None = None) -> Pipe
             options["device"] = config.device
             if config.prior_model:
                 options["model"] = config.prior_model
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
+        with _noting(notes):
             prior_model = make_prior(config.prior, **options)
             sel = sparse.selected()
             prior = prior_model.predict(natural, sel.xy, sel.z_m).astype(np.float32)
-        notes += [str(w.message) for w in caught]
     with _timed(timings, "align"):
         depth, alignment = align_stage(prior, sparse, config)
     timings["total"] = round(time.perf_counter() - t0, 4)

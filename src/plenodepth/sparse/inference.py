@@ -151,13 +151,14 @@ def sparse_from_batch(
         if limit is None:
             limit = float(card.get("max_uncertainty", DEFAULT_MAX_UNCERTAINTY))
         certain = kept & (unc <= limit)
-        if certain.sum() < min(MIN_KEPT_LENSES, kept.sum()):
+        n_certain = int(certain.sum())
+        if n_certain < min(MIN_KEPT_LENSES, kept.sum()):
             n_keep = min(MIN_KEPT_LENSES, int(kept.sum()))
             order = np.flatnonzero(kept)[np.argsort(unc[kept], kind="stable")[:n_keep]]
             certain = np.zeros_like(kept)
             certain[order] = True
             warnings.warn(
-                f"only {int((kept & (unc <= limit)).sum())} lenses are within the uncertainty "
+                f"only {n_certain} lenses are within the uncertainty "
                 f"limit {limit:g}; kept the {n_keep} most certain instead (their predicted "
                 f"error reaches {float(unc[order].max()):.2f}); pass --max-uncertainty to "
                 "choose the limit yourself",

@@ -7,6 +7,8 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 
+from .model import LOG_SCALE_MAX, LOG_SCALE_MIN
+
 LossName = Literal["masked-mse", "weighted-mask", "huber", "laplace-nll"]
 
 #: Losses that need the uncertainty channel of the network.
@@ -41,14 +43,23 @@ def masked_loss(
     m = mask.to(pred.dtype)
     if kind == "weighted-mask":
         m = m * centre_weights(pred.shape[-1]).to(pred.device, pred.dtype)
-    diff = torch.where(mask, pred - target, torch.zeros_like(pred))
+    diff = _masked_diff(pred, target, mask)
     if kind == "huber":
         per_px = F.huber_loss(diff, torch.zeros_like(diff), reduction="none", delta=huber_delta)
     elif kind in ("masked-mse", "weighted-mask"):
         per_px = diff * diff
     else:
         raise ValueError(f"unknown loss {kind!r}")
-    return (per_px * m).sum() / m.sum().clamp_min(1e-12)
+    return _weighted_mean(per_px, m)
+
+
+def _masked_diff(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``pred - target`` where ``mask``, else 0 (so NaN targets there never reach a gradient)."""
+    return torch.where(mask, pred - target, torch.zeros_like(pred))
+
+
+def _weighted_mean(per_px: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    return (per_px * weight).sum() / weight.sum().clamp_min(1e-12)
 
 
 def laplace_nll(
@@ -56,7 +67,7 @@ def laplace_nll(
     log_scale: torch.Tensor,
     target: torch.Tensor,
     mask: torch.Tensor,
-    log_scale_range: tuple[float, float] = (-7.0, 3.0),
+    log_scale_range: tuple[float, float] = (LOG_SCALE_MIN, LOG_SCALE_MAX),
 ) -> torch.Tensor:
     """Laplace negative log-likelihood ``|p - y| / b + log b`` (constant dropped), ``b =
     exp(log_scale)``, averaged over ``mask``.
@@ -65,8 +76,6 @@ def laplace_nll(
     occlusion edges) and in ``b`` the expected absolute error, so ``b`` is a calibrated
     per-pixel confidence. ``log_scale`` is clamped so a pixel cannot buy an unbounded reward.
     """
-    m = mask.to(pred.dtype)
     s = log_scale.clamp(*log_scale_range)
-    diff = torch.where(mask, pred - target, torch.zeros_like(pred)).abs()
-    per_px = diff * torch.exp(-s) + s
-    return (per_px * m).sum() / m.sum().clamp_min(1e-12)
+    per_px = _masked_diff(pred, target, mask).abs() * torch.exp(-s) + s
+    return _weighted_mean(per_px, mask.to(pred.dtype))

@@ -222,12 +222,12 @@ def uncertainty_table(
     rows = []
     for thr in UNCERTAINTY_TABLE_THRESHOLDS:
         keep = valid & (uncertainty <= thr)
-        m = depth_metrics(z, gt, mask=keep) if keep.any() else None
+        m = depth_metrics(z, gt, mask=keep)  # NaN metrics where nothing is kept
         rows.append({
             "max_uncertainty": thr,
             "coverage": float(keep.sum() / max(valid.sum(), 1)),
-            "mare": m["mare"] if m else float("nan"),
-            "delta1": m["delta1"] if m else float("nan"),
+            "mare": m["mare"],
+            "delta1": m["delta1"],
         })  # fmt: skip
     return rows
 
@@ -270,6 +270,8 @@ def train(
             raise PlenodepthError(f"{ckpt_path}: no checkpoint to resume from")
         (out / "checkpoints").mkdir(parents=True, exist_ok=True)
 
+    if config.loss in UNCERTAINTY_LOSSES and config.loss_space != "model":
+        raise PlenodepthError(f"--loss {config.loss} is computed in the model's depth space only")
     info = read_dataset_info(dataset)
     train_arr = loader(str(dataset), "train")
     test_arr = loader(str(dataset), "test")
@@ -316,8 +318,6 @@ def train(
         if cfg.model.front_end == "sweep" and not cfg.model.sweep_factors:
             cfg = replace(cfg, model=_with_sweep_geometry(cfg.model, calibrations, dataset))
 
-    if cfg.loss in UNCERTAINTY_LOSSES and cfg.loss_space != "model":
-        raise PlenodepthError(f"--loss {cfg.loss} is computed in the model's depth space only")
     torch.manual_seed(cfg.seed)
     net = MicrolensDepthNet(cfg.model)
     init_output_bias(net)
