@@ -196,3 +196,44 @@ def test_calibration_json_mistakes_are_one_clear_line(tmp_path: Path, capsys) ->
     with pytest.raises(PlenodepthError, match="larger than"):
         resolve_calibration(Calibration.for_camera(R12.with_sensor(128, 128)), (256, 256))
     assert not (tmp_path / "o").exists()
+
+
+# ------------------------------------------------------------------------------ drawn cameras
+def test_random_cameras_differ_per_scene_and_follow_their_seed(tmp_path: Path) -> None:
+    from plenodepth.envelope import TRAINING_ENVELOPE
+    from plenodepth.simulate.cameras import draw_calibration
+
+    folders = simulate_dataset(tmp_path / "a", 3, seed=4, camera="random", size=(96, 96),
+                               samples=1, progress=False)  # fmt: skip
+    pitches = []
+    for f in folders:
+        cap = load_capture(f)
+        cam, grid = cap.camera, cap.grid
+        assert cam is not None and TRAINING_ENVELOPE.violations(cam, grid) == []
+        # 96 canonical px = 4 lenses across on every camera, whatever its pitch.
+        assert cam.width_px == round(4 * grid.pitch_px)
+        assert abs(grid.pitch_px / cam.micro_image_pitch_px - 1.0) < 1e-9
+        lo, hi = cam.scene_depth_range_m()
+        inside = (cap.depth_gt >= lo * 0.999) & (cap.depth_gt <= hi * 1.001)
+        assert inside.mean() > 0.85  # the scene follows its own camera (2-8 % put outside)
+        pitches.append(grid.pitch_px)
+    assert len(set(pitches)) == 3
+    # Scene i's camera comes from the scene's seed alone (shards and reruns agree).
+    again = draw_calibration(int(_scene_info(folders[1])["seed"]), lenses=4)
+    assert again.grid == load_capture(folders[1]).grid
+
+
+def test_random_cameras_span_the_envelope() -> None:
+    from plenodepth.envelope import TRAINING_ENVELOPE, lattice_angle_deg
+    from plenodepth.simulate.cameras import draw_calibration
+
+    cams = [draw_calibration(s) for s in range(200)]
+    pitch = np.array([c.grid.pitch_px for c in cams])
+    fnum = np.array([c.camera.f_number for c in cams])
+    angles = np.array([lattice_angle_deg(c.grid) for c in cams])
+    assert pitch.min() < 20 and pitch.max() > 40 and fnum.min() < 2.1 and fnum.max() > 3.9
+    assert 0.35 < np.mean(np.abs(angles - 30.0) < 3.0) < 0.65  # rows and columns alike
+    off = np.minimum(np.abs(angles), np.abs(angles - 30.0))
+    assert off.min() < 0.1 and off.max() <= TRAINING_ENVELOPE.max_rotation_deg
+    for c in cams:
+        assert TRAINING_ENVELOPE.violations(c.camera, c.grid) == []

@@ -229,6 +229,33 @@ class Camera:
             z = np.where(b > f, f * b / (b - f), np.nan)
         return z * 1e-3
 
+    def apparent_virtual_depth(self, z_m: ArrayLike) -> FloatArray:
+        """The camera-independent depth a flower stack shows: baseline / disparity of a point at
+        ``z`` metres, ``q = v (D + B) / (D + v B)`` (:func:`apparent_from_image_distance`)."""
+        b = self.image_distance_mm(z_m)
+        return apparent_from_image_distance(b, self.mla_distance_mm, self.sensor_distance_mm)
+
+    def object_distance_from_apparent(self, q: ArrayLike) -> FloatArray:
+        """Metric depth [m] of apparent virtual depth ``q`` (inverse of
+        :meth:`apparent_virtual_depth`); NaN where no real object has it."""
+        qq = np.asarray(q, dtype=np.float64)
+        d, bb = self.mla_distance_mm, self.sensor_distance_mm
+        with np.errstate(divide="ignore", invalid="ignore"):
+            b = image_distance_from_apparent(qq, d, bb)
+            f = self.focal_length_mm
+            z = np.where((qq > 0) & (qq * bb < d + bb) & (b > f), f * b / (b - f), np.nan)
+        return z * 1e-3
+
+    def depth_sensitivity_to_apparent(self, q: ArrayLike) -> FloatArray:
+        """``|d ln z / d ln q|``: a relative error ``e`` in apparent virtual depth ``q`` is a
+        relative depth error ``e`` times this (first order). From ``b(q)`` and ``z(b)``:
+        ``d ln b / d ln q = q B / (D + B - q B)``, ``d ln z / d ln b = -F / (b - F)``."""
+        qq = np.asarray(q, dtype=np.float64)
+        d, bb, f = self.mla_distance_mm, self.sensor_distance_mm, self.focal_length_mm
+        with np.errstate(divide="ignore", invalid="ignore"):
+            b = image_distance_from_apparent(qq, d, bb)
+            return np.abs(qq * bb / (d + bb - qq * bb) * f / (b - f))
+
     # ----------------------------------------------------------------- disparity
     def disparity_px(self, v: ArrayLike, baseline_px: ArrayLike) -> FloatArray:
         """Shift between two micro-images of a point at virtual depth ``v``.
@@ -340,6 +367,23 @@ class Camera:
                 "object in front of the main lens (D + vB <= F); check F, D and B"
             )
         return (z_near, z_far)
+
+
+def apparent_from_image_distance(b_mm: Any, d_mm: Any, sensor_mm: Any) -> Any:
+    """Apparent virtual depth ``q`` of a main-lens image at ``b`` mm: ``(D + B)(b - D) / (B b)``.
+
+    A point at virtual depth ``v = (b - D) / B`` moves by ``d (D + v B) / (v (D + B))`` between
+    micro-images whose centres are ``d`` apart (:meth:`Camera.disparity_px`), so a flower
+    stack resampled to a canonical pitch shows baseline / disparity ``q = v (D + B) / (D + v B)``
+    whatever the camera: the quantity a camera-independent network predicts (``D + v B = b``).
+    Plain arithmetic, so it takes numpy arrays and torch tensors alike.
+    """
+    return (d_mm + sensor_mm) * (b_mm - d_mm) / (sensor_mm * b_mm)
+
+
+def image_distance_from_apparent(q: Any, d_mm: Any, sensor_mm: Any) -> Any:
+    """Inverse of :func:`apparent_from_image_distance`: ``b = D (D + B) / (D + B - q B)``."""
+    return d_mm * (d_mm + sensor_mm) / (d_mm + sensor_mm - q * sensor_mm)
 
 
 def _lens_focal_from_virtual_depth(b_mm: float, v_i: float) -> float:

@@ -42,6 +42,13 @@ T = TypeVar("T")
 
 SPARSE_METHODS = ("network", "geometric")
 PRIORS = ("auto", "depth-anything", "guided", "onnx")
+#: Dense stages: ``solver`` (confidence-weighted edge-aware densification of the sparse points,
+#: a real prior aligned first, :mod:`plenodepth.dense.solver`) or ``align`` (the paper's: the
+#: prior aligned to the kept points, nothing else).
+DENSE_METHODS = ("solver", "align")
+#: Evidence the solver reads: the sparse method's own points, or those fused with the other
+#: method's (:func:`plenodepth.dense.fusion.fuse`).
+DENSE_EVIDENCE = ("sparse", "fused")
 
 
 @dataclass(frozen=True)
@@ -61,17 +68,26 @@ class PipelineConfig:
     align: str = "theil-sen"
     max_range_m: float = 100.0
     device: str = "auto"
+    dense: str = "solver"
+    dense_evidence: str = "sparse"
+    #: Mask dense pixels whose expected relative error exceeds this (None: keep all).
+    max_dense_uncertainty: float | None = None
 
     def __post_init__(self) -> None:
         for name, value, allowed in (
             ("sparse", self.sparse, SPARSE_METHODS),
             ("prior", self.prior, PRIORS),
             ("align", self.align, ALIGN_METHODS),
+            ("dense", self.dense, DENSE_METHODS),
+            ("dense-evidence", self.dense_evidence, DENSE_EVIDENCE),
         ):
             if value not in allowed:
                 raise PlenodepthError(f"--{name} {value!r}: choose one of {', '.join(allowed)}")
         if self.prior_output is not None and self.prior != "onnx":
             raise PlenodepthError("--prior-output describes an ONNX model: add --prior onnx")
+        m = self.max_dense_uncertainty
+        if m is not None and not m > 0:
+            raise PlenodepthError(f"--max-dense-uncertainty {m}: give a positive relative error")
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,6 +105,8 @@ class PipelineResult:
     notes: list[str] = field(default_factory=list)
     #: The demosaiced, devignetted raw every stage read (reuse it instead of demosaicing again).
     image: NDArray[np.float32] | None = None
+    #: (H, W) expected absolute relative error of ``depth`` (dense solver only).
+    uncertainty: NDArray[np.float32] | None = None
 
 
 @contextmanager
@@ -156,7 +174,7 @@ def _require_sparse_points(sparse: SparseDepth) -> None:
 #: Report names of the shot's stages (``report.json`` ``timings_s``).
 _REPORT_NAMES = (("demosaic", "demosaic"), ("stacks:", "stacks"), ("network:", "sparse"),
                  ("geometric", "sparse"), ("natural:", "natural"), ("prior:", "prior"),
-                 ("dense:", "align"))  # fmt: skip
+                 ("dense:", "align"), ("solver:", "dense"))  # fmt: skip
 
 
 class Pipeline:
@@ -231,16 +249,28 @@ class Pipeline:
             sparse = shot.sparse(source)
             _require_sparse_points(sparse)  # before the prior, which needs them too
             self.prior_model()
-            depth, alignment = shot.dense(self.config.align, source)
+            uncertainty = None
+            if self.config.dense == "solver":
+                solution = shot.solver(source, self.config.dense_evidence)
+                depth, uncertainty, alignment = solution.depth, solution.uncertainty, solution.info
+                if self.config.max_dense_uncertainty is not None:
+                    from .dense.uncertainty import mask_uncertain
+
+                    depth = mask_uncertain(depth, uncertainty, self.config.max_dense_uncertainty)
+            else:
+                depth, alignment = shot.dense(self.config.align, source)
         timings = shot.report_timings()
         if source == "network":
             timings = {"load_model": self.load_seconds.get("model:main", 0.0), **timings}
         timings["total"] = round(time.perf_counter() - t0, 4)
         metrics = evaluate_result(capture, sparse, depth) if capture.depth_gt is not None else None
+        prior = shot.prior(source) if self.config.dense == "align" or uses_prior(self) else None
         return PipelineResult(
-            sparse=sparse, natural=shot.natural(source), prior=shot.prior(source),
+            sparse=sparse, natural=shot.natural(source),
+            prior=prior if prior is not None else np.zeros((0, 0), np.float32),
             prior_name=self.prior_model().name, depth=depth, alignment=alignment,
             timings=timings, metrics=metrics, notes=self.notes + notes, image=shot.image(),
+            uncertainty=uncertainty,
         )  # fmt: skip
 
 
@@ -342,7 +372,7 @@ class Shot:
             c = self.pipeline.config
             return sparse_from_batch(
                 net, card, batch, c.texture_threshold, self.pipeline.device,
-                max_uncertainty=c.max_uncertainty,
+                max_uncertainty=c.max_uncertainty, camera=self.capture.camera,
             )  # fmt: skip
 
         return self.stage(f"network:{key}", run)
@@ -392,10 +422,41 @@ class Shot:
         c = self.pipeline.config
         return self.stage(
             f"dense:{source}:{aligner}",
-            lambda: align_stage(
-                self.prior(source), self.sparse(source), replace(c, align=aligner)
-            ),
+            lambda: align_stage(self.prior(source), self.sparse(source), replace(c, align=aligner)),
         )
+
+    def solver(self, source: str = "network", evidence: str = "sparse") -> Any:
+        """Dense depth and uncertainty by the solver (a
+        :class:`plenodepth.dense.solver.DenseSolution`) from the source's points."""
+        return self.stage(f"solver:{source}:{evidence}",
+                          lambda: solver_stage(self, source, evidence))  # fmt: skip
+
+
+def uses_prior(pipeline: Pipeline) -> bool:
+    """Whether the dense solver reads the prior: only a monocular model (the guided prior is
+    built from the very points the solver densifies, so it adds nothing to them)."""
+    return not getattr(pipeline.prior_model(), "is_point_derived", False)
+
+
+def solver_stage(shot: Shot, source: str, evidence: str) -> Any:
+    """The dense solver on one source's points (fused with the other method's if asked)."""
+    from .dense.fusion import evidence as points_of
+    from .dense.fusion import fuse
+    from .dense.solver import densify
+
+    sparse = shot.sparse(source)
+    _require_sparse_points(sparse)
+    pts = points_of(sparse)
+    if evidence == "fused":
+        other = shot.sparse("network" if source == "geometric" else "geometric")
+        pts = fuse(pts, points_of(other))
+    prior = shot.prior(source) if uses_prior(shot.pipeline) else None
+    solution = densify(
+        shot.natural(source), pts.xy, pts.z_m, pts.sigma, shot.capture.grid.pitch_px,
+        prior=prior, min_inv_depth=1.0 / shot.pipeline.config.max_range_m,
+    )  # fmt: skip
+    solution.info.update(method="solver", evidence=evidence, **pts.info())
+    return solution
 
 
 def run_pipeline(capture: Capture, config: PipelineConfig | None = None) -> PipelineResult:
@@ -434,7 +495,14 @@ def write_outputs(
         staged_output_dir,
         write_png,
     )
-    from .outputs import depth_range, ply_bytes, point_cloud, preview_png, write_depth_png
+    from .outputs import (
+        depth_range,
+        ply_bytes,
+        point_cloud,
+        preview_png,
+        uncertainty_preview_png,
+        write_depth_png,
+    )
 
     camera = capture.camera
     out = Path(out_dir)
@@ -451,6 +519,10 @@ def write_outputs(
                            preview_png(blank, "sparse metric depth (kept lenses)", vr,
                                        points=(sel.xy, sel.z_m)))  # fmt: skip
         write_png(tmp / "natural.png", result.natural)
+        if result.uncertainty is not None:
+            atomic_save_npy(tmp / "depth_uncertainty.npy", result.uncertainty.astype(np.float32))
+            atomic_write_bytes(tmp / "depth_uncertainty_preview.png",
+                               uncertainty_preview_png(result.uncertainty))  # fmt: skip
         if camera is not None:
             pts, cols = point_cloud(result.depth, result.natural, camera.natural_focal_px,
                                     camera.principal_point_px)  # fmt: skip
@@ -474,5 +546,3 @@ def write_outputs(
         report.update(extra_report or {})
         atomic_write_json(tmp / "report.json", json.loads(json.dumps(report, default=json_default)))
     return out
-
-

@@ -20,7 +20,11 @@ depth range and the share of depth_gt inside it).
 with a camera block: then exactly that camera, its grid (pitch, rotation, rows/columns,
 reference lens, lens types, distortion), sensor and optics. --size W H renders a centred sensor
 crop with the same optics; every lens stays where it was relative to the optical axis (the
-sensor centre), and scenes fill the crop's field of view.
+sensor centre), and scenes fill the crop's field of view. --camera random draws a new camera
+per scene from its seed, across the envelope the shipped any-camera network is trained on
+(pitch 18-42 px, f/2-f/4, 12-50 mm lenses, rows or columns lattices rotated up to 2 degrees,
+lens types laid out as in real files; plenodepth.simulate.cameras); --size then counts
+canonical 23.5 px pixels, so every camera's crop holds about the same number of lenses.
 
 Scene depths follow the camera: by default the range its lens types focus, no farther than the
 total covering plane (v = 2) and no nearer than v = 8 (r5-like 0.292-2 m, r12-a 0.353-0.375 m,
@@ -49,9 +53,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--scenes", type=T.int_range(1, 1_000_000), default=1, help="number of scenes (default 1)"
     )
     parser.add_argument("--seed", type=seed, default=0, help="dataset seed (default 0)")
-    parser.add_argument("--camera", default="r5-like", metavar="PRESET|calibration.json",
+    parser.add_argument("--camera", default="r5-like", metavar="PRESET|calibration.json|random",
                         help="camera preset (r5-like, r12-a, r29-like, r42-like; default "
-                             "r5-like) or a calibration.json with optics")  # fmt: skip
+                             "r5-like), a calibration.json with optics, or random: a new "
+                             "camera per scene from the training envelope")  # fmt: skip
     parser.add_argument(
         "--size",
         type=T.size_px,

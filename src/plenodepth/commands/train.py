@@ -45,6 +45,7 @@ _CONFIG_OPTIONS = (
     ("epochs", "epochs"), ("batch_size", "batch_size"), ("lr", "lr"), ("seed", "seed"),
     ("loss", "loss"), ("lr_schedule", "lr_schedule"), ("device", "device"),
     ("max_batches", "max_batches_per_epoch"), ("gt", "gt"), ("init", "init"),
+    ("target", "target"),
 )  # fmt: skip
 _MODEL_OPTIONS = ("depth_space", "parallel_encoders", "front_end", "input_norm")
 
@@ -56,6 +57,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=T.batch_size, help="stacks per batch (128)")
     parser.add_argument("--lr", type=T.learning_rate, help="Adam learning rate (0.001)")
     parser.add_argument("--seed", type=T.seed, help="random seed (0)")
+    parser.add_argument(
+        "--target", choices=("metric", "apparent"),
+        help="what the network predicts: apparent virtual depth (camera-independent: runs on "
+             "any camera of the training envelope) or metric depth (the training camera only); "
+             "default: the recipe's, or the --init model's",
+    )  # fmt: skip
     parser.add_argument(
         "--preset", choices=("cpu", "paper", "tiny"), help="network widths (cpu)"
     )

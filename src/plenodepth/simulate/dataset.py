@@ -34,9 +34,12 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from ..calibration import Calibration, load_calibration
+from ..envelope import TRAINING_ENVELOPE, CameraEnvelope
 from ..errors import PlenodepthError
 from ..io import atomic_write_json, write_png
 from ..optics import Camera
+from ..stacks.crops import CANONICAL_PITCH_PX
+from .cameras import DEFAULT_LENSES
 from .render import (
     RenderConfig,
     SceneTracer,
@@ -59,6 +62,8 @@ _STREAM_STEREO = 11
 
 #: Scene families :func:`simulate_dataset` can draw from.
 SCENE_LAYOUTS = ("random", "planes")
+#: ``--camera`` value that draws a new camera per scene from the training envelope.
+RANDOM_CAMERA = "random"
 
 
 def scene_seed(seed: int, index: int) -> int:
@@ -177,10 +182,16 @@ def render_pinhole(
                 # (the cameras look forward, d_z > 0).
                 slope = rays[:, :2] / rays[:, 2:3]
                 start = centre[None, :2] - centre[2] * slope
-                o = (_t(start[:, 0], torch.float32), _t(start[:, 1], torch.float32),
-                     torch.zeros(len(pts)))
-                d = (_t(slope[:, 0], torch.float32), _t(slope[:, 1], torch.float32),
-                     torch.ones(len(pts)))
+                o = (
+                    _t(start[:, 0], torch.float32),
+                    _t(start[:, 1], torch.float32),
+                    torch.zeros(len(pts)),
+                )
+                d = (
+                    _t(slope[:, 0], torch.float32),
+                    _t(slope[:, 1], torch.float32),
+                    torch.ones(len(pts)),
+                )
                 acc += tracer.radiance(o, d)
             out[y0:y1, x0:x1] = (acc.numpy() / samples).reshape(y1 - y0, x1 - x0, 3)
     return out
@@ -202,8 +213,7 @@ def render_stereo(
         r, t = rig.pose(side)
         radiance = render_pinhole(scene, k, r, t, rig.size, samples, seed * 2 + i, textures)
         images[side] = natural_image(radiance, sensor)
-    return {"left": images["left"], "right": images["right"],
-            "calibration": rig.calibration_dict()}
+    return {"left": images["left"], "right": images["right"], "calibration": rig.calibration_dict()}
 
 
 def write_stereo(folder: str | os.PathLike[str], stereo: dict[str, Any]) -> Path:
@@ -301,7 +311,7 @@ def simulate_dataset(
     n_scenes: int,
     seed: int = 0,
     *,
-    camera: str | os.PathLike[str] | Camera | Calibration = "r5-like",
+    camera: str | os.PathLike[str] | Camera | Calibration | CameraEnvelope = "r5-like",
     size: Sequence[int] | None = None,
     samples: int = 16,
     textures_dir: str | os.PathLike[str] | None = None,
@@ -319,7 +329,12 @@ def simulate_dataset(
 
     ``camera``: a preset, a :class:`Camera`, a :class:`Calibration` or a ``calibration.json``
     path (:func:`resolve_calibration`); ``size`` renders a centred sensor crop of it with the
-    same optics and lens positions. ``layout`` is ``"random"`` (:meth:`Scene.random`, the
+    same optics and lens positions. ``"random"`` (:data:`RANDOM_CAMERA`) or a
+    :class:`CameraEnvelope` draws a new camera per scene from the scene's seed
+    (:func:`plenodepth.simulate.cameras.draw_calibration`, default envelope
+    :data:`~plenodepth.envelope.TRAINING_ENVELOPE`); ``size`` then counts canonical (23.5 px)
+    pixels: each camera's square crop holds ``min(size) / 23.5`` micro-image pitches across.
+    ``layout`` is ``"random"`` (:meth:`Scene.random`, the
     evaluation distribution) or ``"planes"`` (:meth:`Scene.planes`, textured planes over the
     whole depth range, for training). ``depth_range`` ``(near, far)`` metres overrides the
     camera's default scene range (:meth:`Camera.scene_depth_range_m`); each ``scene.json``
@@ -336,10 +351,34 @@ def simulate_dataset(
         raise PlenodepthError(f"--scenes must be at least 1, got {n_scenes}")
     if layout not in SCENE_LAYOUTS:
         raise PlenodepthError(f"unknown scene layout {layout!r}; use one of {SCENE_LAYOUTS}")
-    calib = resolve_calibration(camera, size)
+    drawn = camera == RANDOM_CAMERA or isinstance(camera, CameraEnvelope)
+    if drawn:
+        from .cameras import draw_calibration
+
+        envelope = camera if isinstance(camera, CameraEnvelope) else TRAINING_ENVELOPE
+        lenses = DEFAULT_LENSES
+        if size is not None:  # --size in canonical (r5-like) pixels: that many lenses across
+            lenses = max(3, int(round(min(size) / CANONICAL_PITCH_PX)))
+
+        def calibration_of(s: int) -> Calibration:
+            return draw_calibration(s, envelope, lenses)
+
+        calib = calibration_of(scene_seed(seed, 0))
+    else:
+        fixed = resolve_calibration(camera, size)  # type: ignore[arg-type]
+
+        def calibration_of(s: int) -> Calibration:
+            return fixed
+
+        calib = fixed
     cam = calib.require_camera("simulation")
     span = scene_depth_range(cam, depth_range)
     pairs: list[Path] = []
+    if drawn and stereo:
+        raise PlenodepthError(
+            "--stereo with --camera random: the stereo rig is built for one camera's sensor; "
+            "render stereo pairs with a fixed --camera"
+        )
     if rgbd is not None:
         from .rgbd import find_pairs, read_pair
 
@@ -371,19 +410,28 @@ def simulate_dataset(
     rig = stereo if isinstance(stereo, StereoRig) else StereoRig(size=cam.sensor_px)
     sample = Scene.planes if layout == "planes" else Scene.random
     written = []
-    bar = tqdm(list(zip(indices, folders, strict=True)), desc="simulate", unit="scene",
-               disable=not progress)
+    bar = tqdm(
+        list(zip(indices, folders, strict=True)),
+        desc="simulate",
+        unit="scene",
+        disable=not progress,
+    )
     for i, folder in bar:
         s = scene_seed(seed, i)
         placement = None
+        if drawn:
+            calib = calibration_of(s)
+            cam = calib.require_camera("simulation")
+            span = scene_depth_range(cam, depth_range)
         if pairs:
             from .rgbd import rgbd_scene
 
             scene, placement = rgbd_scene(pairs[i % len(pairs)], s, cam, span)
         else:
             scene = sample(s, cam, library, depth_range=span)
-        capture = render_capture(scene, cam, calib, samples, s, sensor=sensor, config=config,
-                                 textures=library)
+        capture = render_capture(
+            scene, cam, calib, samples, s, sensor=sensor, config=config, textures=library
+        )
         info = dict(capture.scene or {})
         info.update(dataset_seed=int(seed), index=int(i))
         if placement is not None:

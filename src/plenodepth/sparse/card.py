@@ -21,11 +21,14 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..errors import ModelError
 from ..validation import check_dict, check_float, check_int, check_version, read_json
 from .model import ModelConfig
+
+if TYPE_CHECKING:
+    from ..envelope import CameraEnvelope
 
 CARD_FORMAT = "plenodepth-model"
 CARD_VERSION = 1
@@ -77,6 +80,14 @@ def check_card(card: Any, where: str) -> dict[str, Any]:
         check_dict(camera, where, "camera", ModelError)
         for key in _OPTICS_KEYS:
             check_float(camera.get(key), where, f"camera.{key}", 0.0, err=ModelError, open_lo=True)
+    if card.get("envelope") is not None:
+        from ..envelope import CameraEnvelope
+        from ..errors import PlenodepthError
+
+        try:
+            CameraEnvelope.from_dict(card["envelope"], f"{where}: envelope")
+        except PlenodepthError as exc:
+            raise ModelError(str(exc)) from None
     for key in ("val_metrics", "test_metrics", "training", "normalisation"):
         if card.get(key) is not None:
             check_dict(card[key], where, key, ModelError)
@@ -84,8 +95,8 @@ def check_card(card: Any, where: str) -> dict[str, Any]:
 
 
 #: Card keys with a field of their own (the rest are kept verbatim in ``ModelCard.extra``).
-_FIELDS = ("camera", "rings", "size", "normalisation", "training", "selected_on", "val_metrics",
-           "test_metrics", "model", "name", "texture_threshold", "max_uncertainty",
+_FIELDS = ("camera", "envelope", "rings", "size", "normalisation", "training", "selected_on",
+           "val_metrics", "test_metrics", "model", "name", "texture_threshold", "max_uncertainty",
            "max_uncertainty_rule")  # fmt: skip
 
 
@@ -99,6 +110,10 @@ class ModelCard(Mapping[str, Any]):
     size: int | None = None
     #: Optics of the training camera (``Camera.to_dict()``), None if unknown.
     camera: dict[str, Any] | None = None
+    #: For ``target="apparent"`` networks: the range of cameras trained on
+    #: (:class:`plenodepth.envelope.CameraEnvelope` as JSON), which inference checks instead of
+    #: the camera identity.
+    envelope: dict[str, Any] | None = None
     name: str = ""
     normalisation: dict[str, Any] | None = None
     #: Dataset, command, config, device ... of the run that wrote the card.
@@ -160,6 +175,7 @@ class ModelCard(Mapping[str, Any]):
             rings=None if d.get("rings") is None else int(d["rings"]),
             size=None if d.get("size") is None else int(d["size"]),
             camera=d.get("camera"),
+            envelope=d.get("envelope"),
             name=str(d.get("name", "")),
             normalisation=d.get("normalisation"),
             training=dict(d.get("training") or {}),
@@ -199,12 +215,26 @@ class ModelCard(Mapping[str, Any]):
         """``TrainConfig`` of the run as recorded (a dict: older cards lack newer fields)."""
         return dict(self.training.get("config") or {})
 
+    @property
+    def camera_envelope(self) -> CameraEnvelope | None:
+        """The parsed :attr:`envelope` (None for a card without one)."""
+        from ..envelope import CameraEnvelope
+
+        return None if self.envelope is None else CameraEnvelope.from_dict(self.envelope)
+
+    @property
+    def target(self) -> str:
+        """What the network predicts: ``"metric"`` or ``"apparent"`` (see
+        :mod:`plenodepth.sparse.target`)."""
+        return "metric" if self.model is None else self.model.target
+
     # ------------------------------------------------------------------ writing
     def to_dict(self) -> dict[str, Any]:
         """The JSON object (a deep copy), ``format`` and ``version`` first."""
         d: dict[str, Any] = {"format": CARD_FORMAT, "version": CARD_VERSION}
         values = {
-            "camera": self.camera, "rings": self.rings, "size": self.size,
+            "camera": self.camera, "envelope": self.envelope, "rings": self.rings,
+            "size": self.size,
             "normalisation": self.normalisation, "training": self.training or None,
             "selected_on": self.selection, "val_metrics": self.val_metrics,
             "test_metrics": self.test_metrics,

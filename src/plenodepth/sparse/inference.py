@@ -21,6 +21,7 @@ from ..stacks.dataset import unit_float
 from .card import ModelCard
 from .checkpoint import load_model
 from .model import MicrolensDepthNet
+from .target import target_to_metres
 
 if TYPE_CHECKING:
     from ..stacks import StackBatch
@@ -82,6 +83,9 @@ def check_compatible(
                 "lattice (pitch or rotation differ by more than 0.2 px over a stack); train a "
                 "model on captures of this camera"
             )
+    if card.target == "apparent":
+        _check_envelope(card, camera, grid, where)
+        return
     trained = card.camera
     if camera is None or not isinstance(trained, dict):
         return
@@ -90,9 +94,33 @@ def check_compatible(
         if abs(a - b) > _OPTICS_RTOL * abs(b):
             raise ModelError(
                 f"{where}: model was trained for camera {trained.get('name')!r} ({key} = {a:g}) "
-                f"but the capture's camera {camera.name!r} has {key} = {b:g}; train a model for "
-                "this camera (`plenodepth train`) or pass the matching --model"
+                f"but the capture's camera {camera.name!r} has {key} = {b:g}; use a "
+                "camera-independent model (the shipped default), adapt one to this camera "
+                "(`plenodepth adapt`) or pass the matching --model"
             )
+
+
+def _check_envelope(
+    card: ModelCard, camera: Camera | None, grid: MicrolensGrid | None, where: str
+) -> None:
+    """A camera-independent network runs on any camera inside its card's envelope."""
+    if camera is None:
+        raise ModelError(
+            f"{where}: model {card.name or '(unnamed)'} predicts apparent virtual depth, which "
+            "needs the camera's optics to become metres; give the capture a calibration.json "
+            "with a camera block (`plenodepth calibrate --raytrix cal.xml --focal-length-mm ... "
+            "--f-number ... --focus-distance-m ...`)"
+        )
+    envelope = card.camera_envelope
+    if envelope is None:
+        return
+    bad = envelope.violations(camera, grid)
+    if bad:
+        raise ModelError(
+            f"{where}: camera {camera.name!r} lies outside the envelope model "
+            f"{card.name or '(unnamed)'} was trained on: {'; '.join(bad)}; fine-tune it to this "
+            "camera with `plenodepth adapt --camera calibration.json --out MODEL_DIR`"
+        )
 
 
 def predict_stacks(
@@ -137,8 +165,10 @@ def sparse_from_batch(
     device: str = "cpu",
     batch_size: int = 2048,
     max_uncertainty: float | None = None,
+    camera: Camera | None = None,
 ) -> SparseDepth:
-    """Run the network on a capture's stacks.
+    """Run the network on a capture's stacks; ``camera`` turns a camera-independent network's
+    apparent virtual depth into metres (:mod:`plenodepth.sparse.target`).
 
     ``kept`` is the texture filter's verdict and, for a network with an uncertainty channel,
     also ``uncertainty <= max_uncertainty`` (default: the model card's, else
@@ -148,14 +178,17 @@ def sparse_from_batch(
     from ..stacks import DEFAULT_TEXTURE_THRESHOLD
 
     card = ModelCard.coerce(card)
-    z, unc = predict_stacks_with_uncertainty(net, batch.stacks, batch_size, device)
+    raw, unc = predict_stacks_with_uncertainty(net, batch.stacks, batch_size, device)
+    # The filter reads the network's own uncertainty (relative, in its target quantity: what the
+    # card's max_uncertainty was calibrated on); SparseDepth carries the metric one.
+    z, unc_m = target_to_metres(raw, unc, camera, net.config.target)
     thr = texture_threshold
     if thr is None:
         thr = card.texture_threshold
     if thr is None:
         thr = DEFAULT_TEXTURE_THRESHOLD
     texture = np.asarray(batch.texture, dtype=np.float32)
-    kept = texture >= thr
+    kept = (texture >= thr) & np.isfinite(z) & (z > 0)
     info: dict[str, Any] = {"texture_threshold": thr, "model": card.name}
     score = texture
     if unc is not None:
@@ -181,10 +214,12 @@ def sparse_from_batch(
         kept = certain
         info["max_uncertainty"] = limit
         score = (1.0 / (1.0 + unc)).astype(np.float32)
+    if net.config.target != "metric":
+        info["target"] = net.config.target
     return SparseDepth(
         xy=np.asarray(batch.centres, dtype=np.float64), z_m=z, texture=texture, kept=kept,
         lens_index=np.asarray(batch.lens_index), score=score, method="network", info=info,
-        uncertainty=unc,
+        uncertainty=unc_m,
     )  # fmt: skip
 
 
@@ -209,5 +244,5 @@ def predict(
     check_compatible(card, capture.camera, net.config.rings, where, capture.grid)
     batch = capture_stacks(capture, rings=net.config.rings, size=net.config.size)
     return sparse_from_batch(
-        net, card, batch, texture_threshold, device, batch_size, max_uncertainty
+        net, card, batch, texture_threshold, device, batch_size, max_uncertainty, capture.camera
     )

@@ -13,7 +13,14 @@ Output parameterisation: the last layer predicts a normalised value ``t`` and th
 ``z = exp(log_z_mean + log_z_std * t)`` (``depth_space="log"``, default), or
 ``z = 1 / (inv_mean + inv_std * t)`` (``"inverse"``), or ``z = z_mean + z_std * t``
 (``"metres"``, the paper's). Log depth keeps relative errors even over 0.3-2 m and cannot go
-negative; outputs are always metres.
+negative.
+
+Target (``target``): ``"metric"`` networks (the paper's, and ``mdn-r5-like``) predict depth in
+metres, which holds for the training camera's optics only; ``"apparent"`` networks predict the
+apparent virtual depth ``q`` (baseline / disparity of the canonical stack,
+:func:`plenodepth.optics.apparent_from_image_distance`), which no camera's optics enter, and
+inference turns it into metres with the capture's own camera (:mod:`plenodepth.sparse.target`).
+"Depth" in the methods below is the target quantity: metres or ``q``.
 
 Uncertainty (beyond the paper, ``uncertainty=True``): the decoder's last layer gives a second
 channel, the log of a Laplace scale ``b`` of ``t``, trained by the Laplace negative
@@ -70,6 +77,11 @@ class ModelConfig:
     # "stack": each stack is standardised (zero mean, unit spread over all its pixels) before
     # the encoder, so gain, exposure and vignetting residue need not be learned (beyond the paper).
     input_norm: Literal["none", "stack"] = "none"
+    # What the network predicts (plenodepth.sparse.target): "metric" depth in metres (the
+    # paper's; valid for the training camera only) or "apparent" virtual depth, baseline /
+    # disparity of the canonical stack, which no camera's optics enter; inference turns it into
+    # metres with the capture's own Camera.
+    target: Literal["metric", "apparent"] = "metric"
 
     def __post_init__(self) -> None:
         if self.rings not in (0, 1, 2):
@@ -83,6 +95,8 @@ class ModelConfig:
             self, "sweep_offsets_px", tuple((float(a), float(b)) for a, b in self.sweep_offsets_px)
         )
         object.__setattr__(self, "sweep_factors", tuple(float(f) for f in self.sweep_factors))
+        if self.target not in ("metric", "apparent"):
+            raise ValueError(f"target must be metric or apparent, got {self.target!r}")
         if self.input_norm not in ("none", "stack"):
             raise ValueError(f"input_norm must be none or stack, got {self.input_norm!r}")
         if self.front_end not in ("none", "sweep"):
@@ -127,6 +141,8 @@ class ModelConfig:
         d["mlp_hidden"] = list(self.mlp_hidden)
         d["sweep_offsets_px"] = [list(o) for o in self.sweep_offsets_px]
         d["sweep_factors"] = list(self.sweep_factors)
+        if self.target == "metric":  # cards of metric networks stay as they were written
+            del d["target"]
         return d
 
     @classmethod
@@ -138,6 +154,7 @@ class ModelConfig:
         d["sweep_factors"] = tuple(d.get("sweep_factors", ()))
         d["uncertainty"] = bool(d.get("uncertainty", False))
         d["input_norm"] = d.get("input_norm", "none")
+        d["target"] = d.get("target", "metric")  # cards from before the any-camera network
         return cls(**d)
 
 
@@ -258,7 +275,7 @@ class MicrolensDepthNet(nn.Module):
         return self.decoder(f)
 
     def to_depth(self, t: torch.Tensor) -> torch.Tensor:
-        """Map a normalised prediction to metres."""
+        """Map a normalised prediction to the target quantity (metres, or ``q``)."""
         c = self.config
         u = c.target_mean + c.target_std * t
         if c.depth_space == "log":
@@ -501,4 +518,28 @@ def with_uncertainty(model: MicrolensDepthNet) -> MicrolensDepthNet:
         else:  # the last layer's weight, (in, out, kh, kw): the depth channel
             state[key][:, :1] = value
     out.load_state_dict(state)
+    return out.to(next(model.parameters()).device)
+
+
+def retarget(model: MicrolensDepthNet, target: str, mean: float, std: float,
+             slope: float, offset: float) -> MicrolensDepthNet:  # fmt: skip
+    """A copy of ``model`` predicting ``target`` with normalisation ``(mean, std)``, its last
+    layer changed so that the new normalised output is ``offset + slope * t`` of the old one.
+
+    Fine-tuning a metric network into an apparent-virtual-depth one is a change of variable:
+    on one camera ``log q`` is a smooth, decreasing function of ``log z``, so the affine map
+    fitted on the training targets (``slope`` < 0) starts the new network where the old one
+    was, and only what is camera-specific remains to be learned. The Laplace log scale shifts
+    by ``log |slope|`` (a scale of ``t`` scales by ``|slope|``).
+    """
+    out = MicrolensDepthNet(replace(model.config, target=target, target_mean=mean,  # type: ignore[arg-type]
+                                    target_std=std))  # fmt: skip
+    out.load_state_dict(model.state_dict())
+    last = out.decoder[-1]
+    assert isinstance(last, nn.ConvTranspose2d) and last.bias is not None
+    with torch.no_grad():
+        last.weight[:, :1].mul_(slope)
+        last.bias[:1] = offset + slope * last.bias[:1]
+        if out.config.uncertainty:
+            last.bias[1:] += math.log(abs(slope))
     return out.to(next(model.parameters()).device)

@@ -46,6 +46,7 @@ from tqdm import tqdm
 
 from ..calibration import Calibration
 from ..device import resolve_device
+from ..envelope import CameraEnvelope, envelope_of
 from ..errors import PlenodepthError
 from ..io import atomic_write_json
 from ..metrics import METRIC_KEYS, depth_metrics
@@ -58,9 +59,11 @@ from .model import (
     MicrolensDepthNet,
     ModelConfig,
     init_output_bias,
+    retarget,
     to_target_space,
     with_uncertainty,
 )
+from .target import capture_optics, metres_to_target
 
 #: Split loader: ``(dataset folder, split name) -> arrays`` (see ``load_split_arrays``).
 SplitLoader = Callable[[str, str], dict[str, np.ndarray]]
@@ -105,6 +108,10 @@ class TrainConfig:
     max_batches_per_epoch: int | None = None
     # Ground truth the dataset must have been built with ("exact" | "stereo"); None: any.
     gt: str | None = None
+    # What the network predicts (plenodepth.sparse.target): "metric" or "apparent"; None: the
+    # model's (model.target, or the --init model's). Fine-tuning a metric --init with
+    # target="apparent" re-maps its last layer (plenodepth.sparse.model.retarget).
+    target: str | None = None
     model: ModelConfig = field(default_factory=shipped_model_config)
 
     def __post_init__(self) -> None:
@@ -112,6 +119,8 @@ class TrainConfig:
             raise PlenodepthError(
                 f"unknown lr schedule {self.lr_schedule!r}; use constant or cosine"
             )
+        if self.target not in (None, "metric", "apparent"):
+            raise PlenodepthError(f"--target must be metric or apparent, got {self.target!r}")
         if self.loss_space not in ("model", "metres"):
             raise PlenodepthError(f"loss space must be model or metres, got {self.loss_space!r}")
         if self.loss in UNCERTAINTY_LOSSES and self.loss_space != "model":
@@ -402,6 +411,8 @@ class Trainer:
             print(f"note: {self.data.note}", file=sys.stderr)
         self.calibrations = training_calibrations(self.data.info)
         self.camera = training_camera(self.data.info, self.calibrations)
+        #: [D, B, F] mm of each capture (by capture id): apparent-depth targets need them.
+        self.optics = capture_optics(self.calibrations)
         self.config, init_state = self._resolve_config(config)
         cfg = self.config
         self.mirror = training_mirror(self.calibrations, cfg.model.rings) if cfg.mirror else None
@@ -469,9 +480,14 @@ class Trainer:
                     f"{config.init}: the model has an uncertainty channel; fine-tune it with "
                     "--loss laplace-nll so that channel keeps learning"
                 )
+            target = config.target or init_net.config.target
+            if target != init_net.config.target:
+                init_net = self._retargeted(init_net, target)
             return replace(config, model=init_net.config), init_net.state_dict()
+        if config.target is not None:
+            config = replace(config, model=replace(config.model, target=config.target))  # type: ignore[arg-type]
         mean, std = target_stats(
-            self.data.train.arrays["centre_depth"], config.model.depth_space
+            self.split_targets(self.data.train, config.model.target), config.model.depth_space
         )
         model = replace(config.model, target_mean=mean, target_std=std, uncertainty=uncertainty)
         if model.front_end == "sweep" and not model.sweep_factors:
@@ -500,6 +516,45 @@ class Trainer:
         wrapped = _NormalisedForward(synced).to(self.device)
         ids = [self.dist.local] if self.device.type == "cuda" else None
         return wrapped.net, DistributedDataParallel(wrapped, device_ids=ids)  # type: ignore[return-value]
+
+    def split_targets(self, split: Split, target: str) -> np.ndarray:
+        """Centre-lens ground truth of ``split`` as ``target`` (metres, or apparent virtual
+        depth through each stack's own capture optics)."""
+        z = np.asarray(split.arrays["centre_depth"], dtype=np.float64)
+        if target == "metric":
+            return z
+        self._require_optics(split)
+        ids = np.asarray(split.arrays["capture_id"], dtype=np.intp)
+        return np.asarray(metres_to_target(z, self.optics[ids], target))
+
+    def _require_optics(self, split: Split) -> None:
+        ids = np.unique(np.asarray(split.arrays["capture_id"], dtype=np.intp))
+        missing = [int(i) for i in ids if not np.isfinite(self.optics[i]).all()]
+        if missing:
+            path = self.calibrations[missing[0]][0]
+            raise PlenodepthError(
+                f"{path}: no calibration.json with a camera block; an apparent-virtual-depth "
+                f"network needs every training capture's optics ({len(missing)} captures lack "
+                "them); add them, or train a metric network with --target metric"
+            )
+
+    def _retargeted(self, net: MicrolensDepthNet, target: str) -> MicrolensDepthNet:
+        """``net`` (from --init) turned to predict ``target``: normalisation from the train
+        split, last layer by the least-squares affine map between the normalised old and new
+        targets on the train split (:func:`plenodepth.sparse.model.retarget`)."""
+        c = net.config
+        old = to_target_space(torch.as_tensor(self.split_targets(self.data.train, c.target)),
+                              c.depth_space).numpy()  # fmt: skip
+        new = to_target_space(torch.as_tensor(self.split_targets(self.data.train, target)),
+                              c.depth_space).numpy()  # fmt: skip
+        ok = np.isfinite(old) & np.isfinite(new)
+        if ok.sum() < 2:
+            raise PlenodepthError(f"{self.dataset}: fewer than 2 valid ground-truth depths")
+        mean, std = float(new[ok].mean()), float(max(new[ok].std(), 1e-6))
+        t_old = (old[ok] - c.target_mean) / c.target_std
+        t_new = (new[ok] - mean) / std
+        slope, offset = np.polyfit(t_old, t_new, 1)
+        return retarget(net, target, mean, std, float(slope), float(offset))
 
     # ------------------------------------------------------------------ the loop
     def train(self) -> ModelCard | None:
@@ -567,6 +622,11 @@ class Trainer:
         """Stacks, targets and a mask of the pixels with usable ground truth."""
         b = gather_batch(self.data.train.arrays, idx, self.device)
         y, m = b["target"].float(), b["mask"].bool()
+        target = self.net.config.target
+        if target != "metric":
+            ids = np.asarray(self.data.train.arrays["capture_id"][idx], dtype=np.intp)
+            optics = torch.as_tensor(self.optics[ids], dtype=torch.float64, device=y.device)
+            y = metres_to_target(y.double(), optics, target).float()
         m &= torch.isfinite(y) & (y > 0)
         return b["stack"], torch.where(m, y, torch.ones_like(y)), m
 
@@ -599,7 +659,14 @@ class Trainer:
     # ------------------------------------------------------------------ val, logs, saving
     def validate(self) -> dict[str, Any] | None:
         """Metrics on val (None when the set has no val stacks)."""
-        return evaluate_split(self.net, self.data.val, self.device)
+        return self.evaluate(self.net, self.data.val)
+
+    def evaluate(self, net: MicrolensDepthNet, split: Split) -> dict[str, Any] | None:
+        """:func:`evaluate_split` with the ground truth in the network's target quantity."""
+        if len(split) > 0 and net.config.target != "metric":
+            truth = self.split_targets(split, net.config.target)
+            split = replace(split, arrays={**split.arrays, "centre_depth": truth})
+        return evaluate_split(net, split, self.device)
 
     def log(self, epoch: int, stats: dict[str, float], val: dict[str, Any] | None) -> None:
         """One row of ``metrics.csv`` (and TensorBoard when installed) and a progress line."""
@@ -636,9 +703,11 @@ class Trainer:
         cfg, info, best = self.config, self.data.info, self.state.best
         has_val = len(self.data.val) > 0
         table = best.get("uncertainty_filter")
+        apparent = cfg.model.target == "apparent"
         return ModelCard(
             model=cfg.model,
-            camera=self.camera,
+            camera=None if apparent else self.camera,
+            envelope=training_envelope(self.calibrations).to_dict() if apparent else None,
             rings=cfg.model.rings,
             size=cfg.model.size,
             normalisation={
@@ -673,7 +742,7 @@ class Trainer:
         if not path.is_file():
             return None
         net, card = load_model(path, device=self.device)
-        test = evaluate_split(net, self.data.test, self.device)
+        test = self.evaluate(net, self.data.test)
         card = replace(card, test_metrics=test)
         atomic_write_json(path.with_suffix(".json"), card.to_dict())
         if self.progress and test is not None:
@@ -781,6 +850,14 @@ def training_mirror(
         return None
     axis, source = found.pop()
     return axis, np.asarray(source, dtype=np.intp)
+
+
+def training_envelope(calibrations: list[tuple[str, Calibration | None]]) -> CameraEnvelope:
+    """The envelope of the training cameras (:func:`plenodepth.envelope.envelope_of`)."""
+    found = [(c.camera, c.grid) for _, c in calibrations if c is not None and c.camera is not None]
+    if not found:
+        raise PlenodepthError("no training capture has camera optics; an envelope needs them")
+    return envelope_of(found)
 
 
 def training_camera(
