@@ -197,11 +197,10 @@ def run(args: argparse.Namespace) -> int:
 def _summary(card, out: str) -> str:  # noqa: ANN001 - a ModelCard
     """One line: the exported epoch, how it was chosen, its val and test metrics."""
 
+    from ..sparse.train import metrics_line
+
     def metrics(m: dict | None) -> str:
-        if not m:
-            return "n/a"
-        return (f"MARE {100 * m['mare']:.2f} %, RMSE {m['rmse_cm']:.2f} cm, delta1 "
-                f"{100 * m['delta1']:.1f} %")  # fmt: skip
+        return metrics_line(m, card.target) if m else "n/a"
 
     epoch = card.training.get("exported_epoch")
     how = "best val epoch" if card.selected_on == "val" else "last epoch (no val split)"

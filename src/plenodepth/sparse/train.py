@@ -681,8 +681,8 @@ class Trainer:
         if self.progress:
             print(
                 f"epoch {epoch + 1}/{self.config.epochs}: loss {row['train_loss']:.4f}  "
-                f"val MARE {100 * v['mare']:.2f} %  RMSE {v['rmse_cm']:.2f} cm  "
-                f"delta1 {100 * v['delta1']:.1f} %  ({row['stacks_per_s']:.0f} stacks/s)",
+                f"val {metrics_line(v, self.net.config.target)}  "
+                f"({row['stacks_per_s']:.0f} stacks/s)",
                 file=sys.stderr,
             )
 
@@ -724,6 +724,7 @@ class Trainer:
                                                          self.data.test)},
                 **({"splits_note": self.data.note} if self.data.note else {}),
                 "exported_epoch": best["epoch"],
+                "metrics_quantity": METRICS_QUANTITY[cfg.model.target],
                 "command": self.command,
                 "config": cfg.to_dict(),
                 "device": str(self.device),
@@ -747,12 +748,27 @@ class Trainer:
         atomic_write_json(path.with_suffix(".json"), card.to_dict())
         if self.progress and test is not None:
             print(
-                f"test (scored once, best val epoch {self.state.best['epoch']}): MARE "
-                f"{100 * test['mare']:.2f} %  RMSE {test['rmse_cm']:.2f} cm  delta1 "
-                f"{100 * test['delta1']:.1f} %",
+                f"test (scored once, best val epoch {self.state.best['epoch']}): "
+                f"{metrics_line(test, net.config.target)}",
                 file=sys.stderr,
             )
         return card
+
+
+#: What the card's val / test metrics measure, by network target.
+METRICS_QUANTITY = {
+    "metric": "metric depth (m)",
+    "apparent": "apparent virtual depth q (dimensionless; RMSE fields are 100 x q units)",
+}
+
+
+def metrics_line(m: dict[str, Any], target: str = "metric") -> str:
+    """``MARE .. %  RMSE .. cm  delta1 .. %`` (metric networks) or ``MARE(q) .. %  delta1 ..
+    %`` (apparent-virtual-depth networks, whose errors are in ``q``, not centimetres)."""
+    if target == "apparent":
+        return f"MARE(q) {100 * m['mare']:.2f} %  delta1(q) {100 * m['delta1']:.1f} %"
+    return (f"MARE {100 * m['mare']:.2f} %  RMSE {m['rmse_cm']:.2f} cm  delta1 "
+            f"{100 * m['delta1']:.1f} %")  # fmt: skip
 
 
 def train(
