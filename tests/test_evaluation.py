@@ -50,6 +50,8 @@ def test_every_method_runs_on_a_tiny_capture(captures: Path) -> None:
         "geometric",
         "network",
         "prior-median",
+        "dense-solver",
+        "dense-solver-fused",
         *(f"dense-{a}" for a in M.ALIGN_METHODS),
     }
     for name, method in methods.items():

@@ -107,13 +107,16 @@ def test_predict_end_to_end(capture_dir: Path, tiny_model: Path, tmp_path: Path,
             "--prior", "guided"]  # fmt: skip
     assert main(args) == 0
     for name in ("sparse.csv", "depth.npy", "depth.png", "depth_preview.png", "natural.png",
-                 "points.ply", "report.json"):  # fmt: skip
+                 "points.ply", "report.json", "depth_uncertainty.npy",
+                 "depth_uncertainty_preview.png"):  # fmt: skip
         assert (out / name).is_file(), name
     depth = np.load(out / "depth.npy")
     assert depth.shape == (SIZE[1], SIZE[0]) and depth.dtype == np.float32
     report = json.loads((out / "report.json").read_text())
     assert report["counts"]["sparse_points"] > 10
-    assert {"sparse", "natural", "prior", "align", "total"} <= set(report["timings_s"])
+    assert {"sparse", "natural", "dense", "total"} <= set(report["timings_s"])
+    unc = np.load(out / "depth_uncertainty.npy")
+    assert unc.shape == depth.shape and np.all(unc[np.isfinite(depth)] > 0)
     assert report["metrics"]["dense"]["n"] > 0
     pts, _ = read_ply((out / "points.ply").read_bytes())
     assert len(pts) == report["counts"]["valid_dense_pixels"]
@@ -125,6 +128,16 @@ def test_predict_end_to_end(capture_dir: Path, tiny_model: Path, tmp_path: Path,
     err = capsys.readouterr().err.strip()
     assert "--force" in err and len(err.splitlines()) == 1
     assert main([*args, "--force"]) == 0
+    # --max-dense-uncertainty masks what the map says it does not know.
+    limit = float(np.nanmedian(unc))
+    assert main([*args, "--force", "--max-dense-uncertainty", str(limit)]) == 0
+    masked = np.load(out / "depth.npy")
+    assert np.isnan(masked[unc > limit]).all() and np.isfinite(masked[unc <= limit]).any()
+    capsys.readouterr()
+    assert main([*args, "--force", "--max-dense-uncertainty", "0"]) == 2
+    assert main([*args, "--force", "--dense", "align", "--max-dense-uncertainty", "0.1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "positive" in err[0] and "--dense align" in err[1]
 
 
 def test_predict_bad_inputs_give_one_line_and_no_output(
@@ -181,7 +194,7 @@ def test_demo_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
 def test_predict_with_geometric_sparse(capture_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "geo"
     argv = ["predict", str(capture_dir), "--out", str(out), "--sparse", "geometric",
-            "--prior", "guided", "--align", "ransac"]  # fmt: skip
+            "--prior", "guided", "--dense", "align", "--align", "ransac"]  # fmt: skip
     assert main(argv) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["sparse_method"] == "geometric" and report["alignment"]["method"] == "ransac"
@@ -237,8 +250,10 @@ def test_predict_evaluate_and_the_pipeline_give_identical_numbers(
     ctx = CaptureContext(cap, cap.depth_gt, shared, "cap")
     methods = build_methods(("main",), ("theil-sen",), "guided")
     network = methods["network"].run(ctx)
-    dense = methods["dense-theil-sen"].run(ctx)
+    dense = methods["dense-solver"].run(ctx)
     np.testing.assert_array_equal(dense.depth, direct.depth)
+    aligned = Pipeline(PipelineConfig(prior="guided", device="cpu", dense="align")).run(cap)
+    np.testing.assert_array_equal(methods["dense-theil-sen"].run(ctx).depth, aligned.depth)
     expect = np.where(direct.sparse.kept, direct.sparse.z_m, np.nan)
     np.testing.assert_array_equal(network.depth, expect)
     # The command line writes the same map.

@@ -117,3 +117,26 @@ def read_ply(data: bytes) -> tuple[NDArray[np.float32], NDArray[np.uint8]]:
     rec = np.frombuffer(data[end:], dtype=PLY_VERTEX, count=n)
     pts = np.stack([rec["x"], rec["y"], rec["z"]], axis=1)
     return pts, np.stack([rec["r"], rec["g"], rec["b"]], axis=1)
+
+
+def uncertainty_preview_png(uncertainty: NDArray[np.floating], max_px: int = 1024) -> bytes:
+    """PNG bytes of a dense uncertainty map (expected relative error, 0-30 %, percent scale)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    h, w = uncertainty.shape
+    scale = min(1.0, max_px / max(h, w))
+    fig, ax = plt.subplots(figsize=(max(4, w * scale / 100 + 1.6), max(3, h * scale / 100 + 0.6)))
+    cmap = matplotlib.colormaps["magma"].with_extremes(bad="black", over="white")
+    im = ax.imshow(np.ma.masked_invalid(100.0 * uncertainty), cmap=cmap, vmin=0.0, vmax=30.0,
+                   interpolation="nearest")  # fmt: skip
+    ax.set_title("dense uncertainty (expected relative error)")
+    ax.set_axis_off()
+    bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02, extend="max")
+    bar.set_label("expected error [%]")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()

@@ -15,6 +15,8 @@ alignment in inverse depth -> dense metric depth.
 
 Writes into OUT_DIR: sparse.csv (x, y, z_m, texture, kept[, uncertainty]), depth.npy (metres),
 depth.png (16-bit millimetres), depth_preview.png (colour map with a scale bar),
+depth_uncertainty.npy (expected relative error per pixel, --dense solver) and its preview
+depth_uncertainty_preview.png,
 sparse_preview.png, natural.png, points.ply (coloured point cloud, metres, camera frame) and
 report.json (timings, counts, alignment, and the paper's metrics when the capture has ground
 truth). Nothing is written if the run fails; an existing OUT_DIR needs --force.
@@ -22,7 +24,9 @@ truth). Nothing is written if the run fails; an existing OUT_DIR needs --force.
 examples:
   plenodepth predict data/scene_0000 --out results/scene_0000
   plenodepth predict raw.png --calibration calibration.json --white white.png --out results/x
-  plenodepth predict data/scene_0000 --out r --sparse geometric --prior guided --align ransac
+  plenodepth predict data/scene_0000 --out r --sparse geometric --prior guided --dense align \
+      --align ransac
+  plenodepth predict data/scene_0000 --out r --dense-evidence fused --max-dense-uncertainty 0.1
 """
 
 
@@ -60,7 +64,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--align",
         default="theil-sen",
         choices=("theil-sen", "ransac", "huber", "sgd-huber", "lstsq", "local"),
+        help="aligner of --dense align (the solver aligns a monocular prior by weighted IRLS)",
     )
+    parser.add_argument("--dense", default="solver", choices=("solver", "align"),
+                        help="dense stage: solver (confidence-weighted edge-aware densification "
+                             "of the sparse points; a monocular prior is aligned first) or "
+                             "align (the prior fitted to the kept points)")  # fmt: skip
+    parser.add_argument("--dense-evidence", default="sparse", choices=("sparse", "fused"),
+                        help="points the solver reads: the --sparse method's, or fused with "
+                             "the other method's by their calibrated uncertainties")  # fmt: skip
+    parser.add_argument("--max-dense-uncertainty", type=T.threshold_or_inf, default=None,
+                        help="mask dense pixels whose expected relative error exceeds this "
+                             "(e.g. 0.1; solver only; default: keep all)")  # fmt: skip
     parser.add_argument("--device", type=T.device, default="auto", help="auto, cpu, cuda ...")
     parser.add_argument("--force", action="store_true", help="overwrite an existing OUT_DIR")
 
@@ -111,8 +126,15 @@ def run(args: argparse.Namespace) -> int:
         sparse=args.sparse, model=args.model, texture_threshold=args.texture_threshold,
         max_uncertainty=args.max_uncertainty, prior=args.prior, prior_model=args.prior_model,
         prior_input_size=args.prior_input_size, prior_output=args.prior_output,
-        align=args.align, device=args.device,
+        align=args.align, device=args.device, dense=args.dense,
+        dense_evidence=args.dense_evidence,
+        max_dense_uncertainty=_finite(args.max_dense_uncertainty),
     )  # fmt: skip
+    if args.dense != "solver" and args.max_dense_uncertainty is not None:
+        from ..errors import PlenodepthError
+
+        raise PlenodepthError("--max-dense-uncertainty needs the solver's uncertainty: drop "
+                              "--dense align")  # fmt: skip
     result = run_pipeline(capture, config)
     for note in result.notes:
         print(f"note: {note}")
@@ -120,6 +142,11 @@ def run(args: argparse.Namespace) -> int:
     print(format_summary(result))
     print(f"wrote {out}/ (depth.npy, depth.png, depth_preview.png, points.ply, report.json)")
     return 0
+
+
+def _finite(value: float | None) -> float | None:
+    """``inf`` (no limit) as None."""
+    return None if value is None or value == float("inf") else value
 
 
 def format_summary(result) -> str:  # noqa: ANN001 - PipelineResult

@@ -394,6 +394,8 @@ class GuidedPrior:
 
     name = "guided"
     is_metric_inverse = True
+    #: Built from the sparse points themselves: the dense solver does not read it.
+    is_point_derived = True
 
     def __init__(
         self,

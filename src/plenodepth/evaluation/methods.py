@@ -16,6 +16,10 @@ Methods and what they predict
                     as in the usual median-scaling protocol for up-to-scale models
 ``dense-ALIGNER``   our dense pipeline: the network's kept points align the prior in inverse
                     depth with ALIGNER (theil-sen, ransac, huber, sgd-huber, lstsq, local)
+``dense-solver``    the dense solver (``predict --dense solver``): the network's points
+                    densified by their calibrated uncertainties, edge-aware
+                    (:mod:`plenodepth.dense.solver`); ``dense-solver-fused`` with the
+                    geometric points fused in
 
 Every method reads the stages of :class:`plenodepth.pipeline.Shot`, the same code path as
 ``plenodepth predict``. Stages shared between methods (demosaicing, stacks, the network, the
@@ -81,7 +85,6 @@ class MethodSettings:
     prior_input_size: int = 518
     random_seed: int = 0
     device: str = "cpu"
-
 
 
 class SharedResources(Pipeline):
@@ -224,6 +227,21 @@ def dense_depth(aligner: str, key: str = "main") -> Callable[[CaptureContext], P
     return run
 
 
+def solver_depth(
+    evidence: str = "sparse", key: str = "main"
+) -> Callable[[CaptureContext], Prediction]:
+    """The dense solver (``plenodepth predict --dense solver``) on the network's points."""
+
+    def run(ctx: CaptureContext) -> Prediction:
+        def inner() -> Prediction:
+            solution = ctx.solver(source_of(key), evidence)
+            return Prediction("dense", solution.depth, None, 0.0, {"solver": solution.info})
+
+        return _timed(ctx, inner)
+
+    return run
+
+
 #: Labels of the network rows per model key (benchmark ablations use these keys).
 MODEL_LABELS: dict[str, str] = {
     "main": "sparse network (ours)",
@@ -278,6 +296,14 @@ def build_methods(
             prior_median,
             "scale from the ground truth: an oracle, not a competitor",
         )
+        for evidence, name, what in (
+            ("sparse", "dense-solver", "network points"),
+            ("fused", "dense-solver-fused", "network + geometric"),
+        ):
+            methods[name] = Method(
+                name, f"dense solver ({what}, edge-aware, confidence-weighted)", "dense",
+                "ours", solver_depth(evidence),
+            )  # fmt: skip
         for a in aligners:
             if a not in ALIGN_METHODS:
                 raise PlenodepthError(
