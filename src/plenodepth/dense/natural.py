@@ -14,15 +14,20 @@ is seen by every lens whose micro-image disc contains its ``r``; we blend the ne
 (centre, rings 1 and 2) with a smooth window over the disc and a weight favouring the lens type
 that sees ``v`` sharply, as the multi-focus design intends.
 
-Everything runs as 19 full-image remaps (one per candidate slot), not per lens or per pixel; the
-candidate lenses of every pixel come from the grid's neighbour table (one gather per slot).
+The 19 candidates of a pixel depend only on the lattice cell that holds it, so the pixels are
+grouped by cell once per grid (:func:`_cells`, a ``(cells, ~490)`` layout): each candidate slot is
+then one lookup per *cell*, broadcast over its pixels, and one 4-channel ``cv2.remap`` (RGB plus
+ones, which samples the interpolation weight with the colour). Blocks of 64 cells (tiles of about
+8 x 8 lenses) go through all 19 slots in cache-sized arrays and run in threads; a (cell, slot)
+pair whose lens cannot reach the cell is skipped. No loop runs per lens or per pixel.
 """
 
 from __future__ import annotations
 
+import functools
 import os
-from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -30,8 +35,11 @@ from numpy.typing import NDArray
 
 from ..grid import RING1_OFFSETS, RING2_OFFSETS, MicrolensGrid, hex_round
 from ..optics import Camera
+from ..stacks.demosaic import lens_labels
 
 _CANDIDATES = np.concatenate([np.zeros((1, 2), np.int64), RING1_OFFSETS, RING2_OFFSETS])
+#: Cells rendered together: keeps each slot's temporaries (64 x ~490 px) in the L2 cache.
+_BLOCK = 64
 
 
 def fill_virtual_depth(
@@ -61,61 +69,74 @@ def fill_virtual_depth(
     return np.where(np.isfinite(v), v, np.nanmedian(v))
 
 
-def _candidate_lenses(
-    grid: MicrolensGrid,
-    xs: NDArray[np.float32],
-    ys: NDArray[np.float32],
-    reach_px: NDArray[np.floating],
-) -> Callable[[int], tuple[NDArray[np.intp], NDArray[np.int32]]]:
-    """``slot(k) -> (pixels, lenses)``: for candidate slot ``k`` of 19 (centre lens, ring 1,
-    ring 2 of the lens whose cell holds the pixel), the flat indices of the pixels that slot's
-    lens can reach and that lens's index for each (``-1`` where it is off the image).
+@dataclass(frozen=True, eq=False)
+class _Cells:
+    """Every pixel grouped by the lattice cell that holds it (see :func:`_cells`)."""
 
-    A slot's lens lies at least ``|offset| mu - mu / sqrt(3)`` from every pixel of the cell,
-    and lens ``j`` reaches natural pixels up to ``reach_px[j]`` (``R / k_j``) from its centre: a
-    (cell, slot) pair whose lens cannot reach that far is skipped without touching its pixels
-    (most outer slots of a far scene). The grid's neighbour table answers the rest with one
-    gather; only pixels whose own cell belongs to a lens just off the image (a band under half
-    a pitch wide at the rim) are looked up by lattice coordinates. Slots can be asked for from
-    several threads.
+    #: ``(H W,)`` position of each pixel in the flattened ``(n_cells, M)`` layout.
+    source: NDArray[np.int64]
+    #: ``(n_cells, M)`` pixel x and y of each cell's pixels (0 in the padding past its last).
+    x: NDArray[np.float32]
+    y: NDArray[np.float32]
+    #: ``(n_cells, 19)`` candidate lens of each slot (-1: off the image).
+    members: NDArray[np.int32]
+    #: ``(n_cells,)`` whether the cell's own lattice site is a lens of the grid.
+    real: NDArray[np.bool_]
+    #: ``(19,)`` lower bound of the distance from any pixel of a cell to a slot's lens [px].
+    near_px: NDArray[np.float64]
+
+
+def _cells(grid: MicrolensGrid) -> _Cells:
+    """Pixels grouped by their lattice cell, cached per grid.
+
+    Cells of lenses on the image come first, in lens order; then the cells of lattice sites
+    just off the image that still hold pixels (a band under half a pitch wide at the rim),
+    whose candidates are looked up by lattice coordinates. Grouping turns every per-pixel
+    table lookup of the renderer into one per cell, broadcast over the cell's pixels.
     """
-    axial = hex_round(grid.xy_to_axial(np.stack([xs.ravel(), ys.ravel()], axis=1)))
-    own = grid.index_of(axial)
+    return _cells_cached(grid)
+
+
+@functools.lru_cache(maxsize=4)
+def _cells_cached(grid: MicrolensGrid) -> _Cells:
+    w, h = grid.image_size
+    own = lens_labels(grid).ravel()  # exactly hex_round of each pixel's axial coordinates
     rim = np.flatnonzero(own < 0)
-    rim_axial = axial[rim]
-    del axial
-    own[rim] = grid.n_lenses  # the extra row below
-    members = np.vstack([grid.stack_members(2), np.full((1, len(_CANDIDATES)), -1)])
-    members = members.astype(np.int32)
+    members = grid.stack_members(2)
+    sites_xy = grid.centres
+    if len(rim):
+        own = own.copy()
+        xy = np.stack([rim % w, rim // w], axis=1).astype(np.float64)
+        sites, inverse = np.unique(hex_round(grid.xy_to_axial(xy)), axis=0, return_inverse=True)
+        own[rim] = grid.n_lenses + inverse.ravel()
+        members = np.vstack([members, grid.index_of(sites[:, None, :] + _CANDIDATES[None])])
+        sites_xy = np.vstack([sites_xy, grid.axial_to_xy(sites)])
+    n_cells = len(members)
+    # Cells in square tiles of about 8 x 8 lenses, so that a block of cells is compact on the
+    # image and its lenses reach about as far (most of its slots are then all or nothing).
+    tile = 8.0 * grid.pitch_px
+    perm = np.lexsort((sites_xy[:, 0], sites_xy[:, 1], np.floor(sites_xy[:, 0] / tile),
+                       np.floor(sites_xy[:, 1] / tile)))  # fmt: skip
+    rank = np.empty(n_cells, np.uint16 if n_cells <= 1 << 16 else np.int64)
+    rank[perm] = np.arange(n_cells)
+    cell = rank[own]
+    order = np.argsort(cell, kind="stable")  # a radix sort for up to 65536 cells
+    counts = np.bincount(cell, minlength=n_cells)
+    width = max(int(counts.max()), 1)
+    # Slot of pixel order[i] in its cell's row: i - (pixels in earlier cells).
+    shift = np.arange(n_cells, dtype=np.int64) * width - (np.cumsum(counts) - counts)
+    source = np.empty(len(order), np.int64)
+    source[order] = np.arange(len(order), dtype=np.int64) + shift[cell[order]]
+    x = np.zeros(n_cells * width, np.float32)
+    y = np.zeros(n_cells * width, np.float32)
+    x[source] = np.tile(np.arange(w, dtype=np.float32), h)
+    y[source] = np.repeat(np.arange(h, dtype=np.float32), w)
+    real = perm < grid.n_lenses
     near_px = np.linalg.norm(_CANDIDATES @ grid.basis, axis=1) - grid.pitch_px / np.sqrt(3.0)
-    reach = np.append(np.asarray(reach_px, np.float64), np.inf)  # rim cells: always looked at
-    reachable = np.where(members >= 0, reach[members], 0.0) > near_px[None, :]
-    reachable[-1] = True
-
-    def slot(k: int) -> tuple[NDArray[np.intp], NDArray[np.int32]]:
-        pixels = np.flatnonzero(reachable[own, k])
-        lenses = members[own[pixels], k]
-        at_rim = np.flatnonzero(own[pixels] == grid.n_lenses)
-        if len(at_rim):
-            lenses[at_rim] = grid.index_of(rim_axial + _CANDIDATES[k])
-        return pixels, lenses
-
-    return slot
-
-
-def _sample_points(
-    image: NDArray[np.float32], x: NDArray[np.float32], y: NDArray[np.float32]
-) -> NDArray[np.float32]:
-    """Bilinear samples ``(M, C)`` of an image at ``M`` points (``cv2.remap`` on maps folded
-    into rows, since OpenCV caps a map's side at 32767)."""
-    m = len(x)
-    width = min(m, 4096)
-    rows = -(-m // width)
-    pad = rows * width - m
-    mx = np.pad(x, (0, pad)).reshape(rows, width)
-    my = np.pad(y, (0, pad)).reshape(rows, width)
-    out = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(rows * width, -1)[:m]
+    x, y = x.reshape(n_cells, width), y.reshape(n_cells, width)
+    for arr in (source, x, y):
+        arr.setflags(write=False)
+    return _Cells(source, x, y, members[perm].astype(np.int32), real, near_px)
 
 
 def render_natural(
@@ -135,6 +156,80 @@ def render_natural(
     """
     img = np.ascontiguousarray(image, dtype=np.float32)
     h, w = img.shape[:2]
+    k_lens, sharp, radius = _lens_terms(grid, camera, lens_virtual_depth, border_px,
+                                        focus_sigma_px)  # fmt: skip
+    cells = _cells(grid)
+    reachable = _reachable(cells, radius / k_lens)
+    # Per lens (row -1: no lens): centre, demagnification k, sharpness weight.
+    tables = [
+        np.append(np.asarray(a, np.float32), np.float32(0.0))
+        for a in (grid.centres[:, 0], grid.centres[:, 1], k_lens, sharp)
+    ]
+    neg_inv_r2 = np.float32(-1.0 / (radius * radius))
+    # RGB plus a channel of ones: one 4-channel remap (OpenCV's fast path) samples the colour
+    # and, in channel 3, the interpolation weight that the normalisation divides by.
+    img4 = cv2.merge([*cv2.split(img), np.ones((h, w), np.float32)])
+    acc = np.zeros((*cells.x.shape, 4), np.float32)
+
+    def render_block(start: int) -> None:
+        """Cells ``start .. start + _BLOCK``: all 19 slots summed in cache-sized arrays, then
+        normalised in place."""
+        sl = slice(start, start + _BLOCK)
+        xs, ys, members, usable = cells.x[sl], cells.y[sl], cells.members[sl], reachable[sl]
+        block = acc[sl]
+        for k in range(len(_CANDIDATES)):
+            use = usable[:, k]
+            n_use = int(np.count_nonzero(use))
+            if not n_use:
+                continue
+            # Mostly reachable: every cell of the block, the others with zero weight (cheaper
+            # than gathering the rows); else only the reachable cells.
+            whole = 2 * n_use >= len(use)
+            rows = slice(None) if whole else np.flatnonzero(use)
+            lens = np.where(use, members[:, k], -1) if whole else members[rows, k]
+            cx, cy, kk, sh = (t[lens][:, None] for t in tables)
+            # r - c = (p - c) k: the raw offset from the slot lens's micro-image centre.
+            ex = xs[rows] - cx
+            ex *= kk
+            ey = ys[rows] - cy
+            ey *= kk
+            # Smooth window (1 - |r - c|^2 / R^2)^2 over the patch disc, times sharpness.
+            weight = ex * ex
+            weight += ey * ey
+            weight *= neg_inv_r2
+            weight += np.float32(1.0)
+            np.maximum(weight, np.float32(0.0), out=weight)
+            weight *= weight
+            weight *= sh
+            ex += cx
+            ey += cy
+            sample = cv2.remap(img4, ex, ey, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            weight4 = cv2.merge([weight] * 4)
+            if whole:
+                cv2.accumulateProduct(sample, weight4, block)
+            else:
+                block[rows] += cv2.multiply(sample, weight4)
+        # Normalise; pixels no lens sees (weight ~0) divide by inf and come out as 0.
+        den = block[..., 3]
+        den = np.where(den > 1e-6, den, np.float32(np.inf))
+        cv2.divide(block, cv2.merge([den] * 4), dst=block)
+
+    # numpy and OpenCV release the GIL: blocks of cells run in threads.
+    n_threads = max(1, min(os.cpu_count() or 1, 4))
+    with ThreadPoolExecutor(n_threads) as pool:
+        list(pool.map(render_block, range(0, len(acc), _BLOCK)))
+    rgb = np.take(acc.reshape(-1, 4)[:, :3], cells.source, axis=0)
+    return rgb.reshape(h, w, 3)
+
+
+def _lens_terms(
+    grid: MicrolensGrid,
+    camera: Camera,
+    lens_virtual_depth: NDArray[np.floating],
+    border_px: float | None,
+    focus_sigma_px: float,
+) -> tuple[NDArray[np.float32], NDArray[np.float32], float]:
+    """Per lens: demagnification ``k(v)`` and sharpness weight; the patch disc radius [px]."""
     d_mm, b_mm = camera.mla_distance_mm, camera.sensor_distance_mm
     v = np.asarray(lens_virtual_depth, dtype=np.float64)
     k_lens = ((d_mm + v * b_mm) / (v * (d_mm + b_mm))).astype(np.float32)
@@ -143,51 +238,22 @@ def render_natural(
     blur = camera.blur_radius_px(v, grid.types).astype(np.float32)
     # Sharpness weight with a floor, so a wrongly typed or unknown v never leaves a hole.
     sharp = (0.05 + np.exp(-0.5 * (blur / focus_sigma_px) ** 2)).astype(np.float32)
+    return k_lens, sharp, radius
 
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-    # Per lens (row -1: no lens): centre, demagnification k, sharpness weight; contiguous
-    # tables so that each slot is four plain gathers.
-    def lens_table(values: NDArray[np.floating]) -> NDArray[np.float32]:
-        return np.append(np.asarray(values, np.float32), np.float32(0.0))
 
-    tables = [lens_table(a) for a in (grid.centres[:, 0], grid.centres[:, 1], k_lens, sharp)]
-    inv_r2 = np.float32(1.0 / (radius * radius))
-    flat_x, flat_y = xs.ravel(), ys.ravel()
-    slot_lenses = _candidate_lenses(grid, xs, ys, radius / k_lens)
+def _reachable(cells: _Cells, reach_px: NDArray[np.floating]) -> NDArray[np.bool_]:
+    """``(n_cells, 19)``: whether the cell's slot lens can reach one of the cell's pixels.
 
-    def accumulate(slots: list[int]) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-        acc = np.zeros((h * w, 3), np.float32)
-        wsum = np.zeros(h * w, np.float32)
-        for k in slots:
-            pixels, j = slot_lenses(k)
-            if not len(pixels):
-                continue
-            cx, cy, kk, sh = (t[j] for t in tables)
-            dx, dy = flat_x[pixels] - cx, flat_y[pixels] - cy
-            # |r - c| = |p - c| k: the patch disc of radius R on the raw, with a smooth window.
-            weight = np.square(np.maximum(1.0 - (dx * dx + dy * dy) * (kk * kk) * inv_r2, 0.0))
-            weight *= sh
-            seen = np.flatnonzero(weight)
-            if not len(seen):
-                continue
-            cx, cy, kk, dx, dy, weight = (a[seen] for a in (cx, cy, kk, dx, dy, weight))
-            sample = _sample_points(img, cx + dx * kk, cy + dy * kk)
-            at = pixels[seen]
-            acc[at] += sample * weight[:, None]
-            wsum[at] += weight
-        return acc, wsum
-
-    # numpy and OpenCV release the GIL: the slots split over threads (each with its own sums).
-    n_threads = max(1, min(os.cpu_count() or 1, 4))
-    slots = list(range(len(_CANDIDATES)))
-    with ThreadPoolExecutor(n_threads) as pool:
-        parts = list(pool.map(accumulate, [slots[i::n_threads] for i in range(n_threads)]))
-    acc = sum((a for a, _ in parts[1:]), parts[0][0]).reshape(h, w, 3)
-    wsum = sum((ws for _, ws in parts[1:]), parts[0][1]).reshape(h, w)
-    out = np.zeros_like(acc)
-    seen = wsum > 1e-6
-    out[seen] = acc[seen] / wsum[seen, None]
-    return out
+    A slot's lens lies at least ``near_px`` from every pixel of the cell, and lens ``j``
+    reaches natural pixels up to ``reach_px[j]`` (``R / k_j``) from its centre: a (cell, slot)
+    pair whose lens cannot reach that far is skipped (most outer slots of a far scene). Cells
+    of lattice sites off the image are always looked at.
+    """
+    reach = np.asarray(reach_px, np.float64)
+    members = cells.members
+    lens = members >= 0
+    ok = np.where(lens, reach[np.maximum(members, 0)], 0.0) > cells.near_px[None, :]
+    return lens & (ok | ~cells.real[:, None])
 
 
 def psnr(a: NDArray[np.floating], b: NDArray[np.floating], peak: float = 1.0) -> float:

@@ -211,13 +211,51 @@ def _lens_labels_cached(grid: MicrolensGrid) -> NDArray[np.int32]:
     w, h = grid.image_size
     labels = np.empty((h, w), dtype=np.int32)
     xs = np.arange(w, dtype=np.float64)
-    step = max(1, (1 << 20) // w)  # rows per block: bounds the float64 temporaries
-    for y in range(0, h, step):
-        ys = np.arange(y, min(h, y + step), dtype=np.float64)
-        xy = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None]), axis=-1).reshape(-1, 2)
-        labels[y : y + len(ys)] = grid.nearest_lens(xy).reshape(len(ys), w)
+    if grid.has_distortion:
+        step = max(1, (1 << 20) // w)  # rows per block: bounds the float64 temporaries
+        for y in range(0, h, step):
+            ys = np.arange(y, min(h, y + step), dtype=np.float64)
+            xy = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None]), axis=-1).reshape(-1, 2)
+            labels[y : y + len(ys)] = grid.nearest_lens(xy).reshape(len(ys), w)
+    else:
+        _undistorted_labels(grid, labels)
     labels.setflags(write=False)
     return labels
+
+
+def _undistorted_labels(grid: MicrolensGrid, labels: NDArray[np.int32]) -> None:
+    """:meth:`MicrolensGrid.nearest_lens` of every pixel of an undistorted grid, written into
+    ``labels``: the same float64 arithmetic (axial coordinates, cube rounding, table lookup),
+    but each axial coordinate as a row term plus a column term (no per-pixel matrix product)
+    and in blocks of rows that stay in the cache."""
+    h, w = labels.shape
+    m = np.linalg.inv(grid.basis)
+    ref = np.asarray(grid.reference_px, dtype=np.float64)
+    x = np.arange(w, dtype=np.float64) - ref[0]
+    y = np.arange(h, dtype=np.float64) - ref[1]
+    col0, col1 = x * m[0, 0], x * m[0, 1]
+    row0, row1 = y * m[1, 0], y * m[1, 1]
+    lattice = grid._lattice()
+    table, lo = lattice["table"], lattice["lo"]
+    # Padded by one all-(-1) row and column: out-of-table coordinates are clamped onto them.
+    padded = np.full((table.shape[0] + 2, table.shape[1] + 2), -1, dtype=np.int32)
+    padded[1:-1, 1:-1] = table
+    step = max(1, (1 << 16) // w)
+    for y0 in range(0, h, step):
+        y1 = min(h, y0 + step)
+        q = col0[None, :] + row0[y0:y1, None]  # a0
+        s = col1[None, :] + row1[y0:y1, None]  # a1
+        # hex_round: cube coordinates (q, r, s), round each, fix the one that moved most.
+        r = -q - s
+        rq, rr, rs = np.round(q), np.round(r), np.round(s)
+        dq, dr, ds = np.abs(rq - q), np.abs(rr - r), np.abs(rs - s)
+        fix_q = (dq > dr) & (dq > ds)
+        fix_s = ~fix_q & (ds > dr)
+        rq = np.where(fix_q, -rr - rs, rq)
+        rs = np.where(fix_s, -rq - rr, rs)
+        row = np.clip(rs - (lo[1] - 1), 0, padded.shape[0] - 1).astype(np.intp)
+        col = np.clip(rq - (lo[0] - 1), 0, padded.shape[1] - 1).astype(np.intp)
+        labels[y0:y1] = padded[row, col]
 
 
 def lens_mask(
@@ -240,12 +278,25 @@ def lens_mask(
     Both are combined when both are given. Finally a rim of ``border_px`` (default: the grid's
     ``lens_border_px``, else 0) is eroded away.
     """
+    return _lens_mask(white, grid, pattern, threshold, radius_px, border_px)
+
+
+def _lens_mask(
+    white: NDArray[Any] | None,
+    grid: MicrolensGrid | None,
+    pattern: str = "RGGB",
+    threshold: float = 0.2,
+    radius_px: float | None = None,
+    border_px: float | None = None,
+    peaks: NDArray[np.float32] | None = None,
+) -> NDArray[np.bool_]:
+    """:func:`lens_mask`, with the white's channel peaks when the caller has them."""
     if white is None and grid is None:
         raise ValueError("lens_mask needs a white image, a grid, or both")
     shape = white.shape if white is not None else (grid.image_size[1], grid.image_size[0])
     mask = np.ones(shape, dtype=bool)
     if white is not None:
-        rel = relative_vignetting(white, pattern)
+        rel = relative_vignetting(white, pattern, peaks)
         window = (int(np.ceil(grid.pitch_px)) | 1) if grid is not None else 25
         # cv2.dilate with a rectangle is a fast separable max filter.
         local_max = cv2.dilate(rel, np.ones((window, window), np.uint8),
@@ -261,8 +312,14 @@ def lens_mask(
     if border_px is None:
         border_px = grid.lens_border_px if grid is not None else 0.0
     if border_px > 0:
-        # Euclidean distance to the nearest masked-out pixel; 1 for pixels touching the rim.
-        mask = ndimage.distance_transform_edt(mask) > border_px
+        # Euclidean distance to the nearest masked-out pixel; 1 for pixels touching the rim
+        # (OpenCV's exact transform, as scipy's distance_transform_edt but several times faster;
+        # scipy for a mask without any masked-out pixel, where OpenCV has no distance).
+        if mask.all():
+            mask = ndimage.distance_transform_edt(mask) > border_px
+        else:
+            dist = cv2.distanceTransform(mask.view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+            mask = dist > np.float32(border_px)
     return mask
 
 
@@ -309,9 +366,44 @@ def _lens_classes_cached(grid: MicrolensGrid) -> NDArray[np.int8]:
     return out
 
 
-def _own_class(filtered: NDArray[np.float32], onehot: NDArray[np.float32]) -> NDArray[np.float32]:
-    """Each pixel's value from the channel of its own lens class (cv2 drops a size-1 axis)."""
-    return np.einsum("hwk,hwk->hw", filtered.reshape(onehot.shape), onehot)
+@functools.lru_cache(maxsize=4)
+def _class_uniform(grid: MicrolensGrid) -> NDArray[np.bool_]:
+    """Pixels whose 3x3 neighbourhood (mirrored at the image edge, as the demosaic kernels
+    are) holds one lens class only (cached per grid): there a per-class 3x3 convolution is the
+    plain one."""
+    cls = (lens_classes(grid) + 1).astype(np.uint8)  # off-grid -1 -> 0
+    k = np.ones((3, 3), np.uint8)
+    lo = cv2.erode(cls, k, borderType=cv2.BORDER_REFLECT_101)
+    hi = cv2.dilate(cls, k, borderType=cv2.BORDER_REFLECT_101)
+    out = (lo == hi) & (cls > 0)
+    out.setflags(write=False)
+    return out
+
+
+def _mirror(i: NDArray[np.intp], n: int) -> NDArray[np.intp]:
+    """Indices reflected into ``0 .. n - 1`` like ``cv2.BORDER_REFLECT_101``."""
+    i = np.abs(i)
+    return np.where(i >= n, 2 * (n - 1) - i, i) if n > 1 else np.zeros_like(i)
+
+
+def _class_convolution(
+    images: tuple[NDArray[np.float32], ...],
+    classes: NDArray[np.int8],
+    pixels: NDArray[np.intp],
+    kernel: NDArray[np.float32],
+) -> list[NDArray[np.float32]]:
+    """Each image convolved with ``kernel`` at the flat ``pixels`` only, over the samples of
+    the pixel's own lens class (the per-class normalised convolution of the module docs,
+    edges mirrored like ``cv2.BORDER_REFLECT_101``): one gather of the kernel's taps."""
+    h, w = classes.shape
+    r = kernel.shape[0] // 2
+    dy, dx = np.nonzero(kernel)
+    taps = kernel[dy, dx].astype(np.float32)
+    py, px = np.divmod(pixels, w)
+    yy = _mirror(py[:, None] + (dy - r)[None, :], h)
+    xx = _mirror(px[:, None] + (dx - r)[None, :], w)
+    weight = np.where(classes[yy, xx] == classes[py, px][:, None], taps, np.float32(0.0))
+    return [np.einsum("nk,nk->n", img[yy, xx], weight) for img in images]
 
 
 def demosaic_guided(
@@ -333,30 +425,32 @@ def demosaic_guided(
     per-pixel value, so the result estimates the sensor's pre-mosaic image (what it is measured
     against). Without a white image the guide is uniform: a masked bilinear demosaic per lens,
     never devignetted.
+
+    Each channel is one plain 3x3 convolution of the image: wherever a pixel's 3x3
+    neighbourhood holds a single lens class (all of the default mask, which keeps to the cell
+    interiors) it equals the per-class one, and the few other pixels, plus the rim pixels that
+    fall back to 5x5, are convolved per class by a gather of their taps.
     """
     _check_mosaic(raw)
     if white is None and grid is None and mask is None:
         raise ValueError("guided demosaicing needs a white image, a grid or a mask")
     if white is not None and white.shape != raw.shape:
         raise ValueError(f"white shape {white.shape} differs from raw {raw.shape}")
-    if mask is None:
-        mask = lens_mask(white, grid, pattern=pattern)
-    if mask.shape != raw.shape:
-        raise ValueError(f"mask shape {mask.shape} differs from raw {raw.shape}")
-    level = white_level(raw.dtype, bit_depth)
-    h, w = raw.shape
-    if grid is not None:
-        classes = lens_classes(grid)
-        # One image channel per lens class: a single 3-channel filter2D convolves all three.
-        onehot = (classes[..., None] == np.arange(3, dtype=np.int8)).astype(np.float32)
-    else:
-        onehot = np.ones((h, w, 1), dtype=np.float32)  # no lens layout: white and mask only
     if white is not None:
         peaks = white_peaks(white, pattern)
         guide = white.astype(np.float32)
     else:
         peaks = np.ones(3, dtype=np.float32)
         guide = np.ones(raw.shape, dtype=np.float32)
+    if mask is None:
+        mask = _lens_mask(white, grid, pattern, peaks=peaks if white is not None else None)
+    if mask.shape != raw.shape:
+        raise ValueError(f"mask shape {mask.shape} differs from raw {raw.shape}")
+    level = white_level(raw.dtype, bit_depth)
+    h, w = raw.shape
+    classes = lens_classes(grid) if grid is not None else None
+    # Mask pixels whose 3x3 window spans two lens classes: convolved per class below.
+    mixed = np.flatnonzero(mask & ~_class_uniform(grid)) if grid is not None else None
     data = raw.astype(np.float32)
     out = np.zeros((h, w, 3), dtype=np.float32)
     border = cv2.BORDER_REFLECT_101  # keeps the CFA parity at the image edge
@@ -367,20 +461,22 @@ def demosaic_guided(
         for r, q in sites:
             d[r::2, q::2] = data[r::2, q::2]
             g[r::2, q::2] = guide[r::2, q::2]
-        d3 = d[..., None] * onehot
-        g3 = g[..., None] * onehot
-        num = _own_class(cv2.filter2D(d3, cv2.CV_32F, kernel, borderType=border), onehot)
-        den = _own_class(cv2.filter2D(g3, cv2.CV_32F, kernel, borderType=border), onehot)
+        num = cv2.filter2D(d, cv2.CV_32F, kernel, borderType=border)
+        den = cv2.filter2D(g, cv2.CV_32F, kernel, borderType=border)
+        if classes is not None and len(mixed):
+            num.flat[mixed], den.flat[mixed] = _class_convolution((d, g), classes, mixed, kernel)
         eps = np.float32(1e-6) * peaks[c]
         # Rim pixels whose 3x3 window holds no sample of this channel fall back to 5x5.
-        thin = mask & ~(den > eps)
-        if thin.any():
-            num_w = _own_class(cv2.filter2D(d3, cv2.CV_32F, _K_WIDE, borderType=border), onehot)
-            den_w = _own_class(cv2.filter2D(g3, cv2.CV_32F, _K_WIDE, borderType=border), onehot)
-            num = np.where(thin, num_w, num)
-            den = np.where(thin, den_w, den)
+        thin = np.flatnonzero(mask & ~(den > eps))
+        if len(thin):
+            if classes is not None:
+                wide = _class_convolution((d, g), classes, thin, _K_WIDE)
+            else:
+                wide = [cv2.filter2D(a, cv2.CV_32F, _K_WIDE, borderType=border).flat[thin]
+                        for a in (d, g)]  # fmt: skip
+            num.flat[thin], den.flat[thin] = wide
         ok = mask & (den > eps)
-        if grid is not None:
+        if classes is not None:
             ok &= classes >= 0
         ratio = np.zeros((h, w), dtype=np.float32)
         np.divide(num, den, out=ratio, where=ok)
