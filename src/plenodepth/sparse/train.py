@@ -467,7 +467,7 @@ class Trainer:
         config = replace(config, gt=source)
         uncertainty = config.loss in UNCERTAINTY_LOSSES
         if config.init:
-            init_net, _ = load_model(config.init)
+            init_net, init_card = load_model(config.init)
             if init_net.config.rings != info.get("rings"):
                 raise PlenodepthError(
                     f"{config.init}: model reads rings={init_net.config.rings} but {dataset} "
@@ -482,7 +482,7 @@ class Trainer:
                 )
             target = config.target or init_net.config.target
             if target != init_net.config.target:
-                init_net = self._retargeted(init_net, target)
+                init_net = self._retargeted(init_net, init_card, target)
             return replace(config, model=init_net.config), init_net.state_dict()
         if config.target is not None:
             config = replace(config, model=replace(config.model, target=config.target))  # type: ignore[arg-type]
@@ -538,19 +538,42 @@ class Trainer:
                 "them); add them, or train a metric network with --target metric"
             )
 
-    def _retargeted(self, net: MicrolensDepthNet, target: str) -> MicrolensDepthNet:
+    def _retargeted(self, net: MicrolensDepthNet, card: ModelCard,
+                    target: str) -> MicrolensDepthNet:  # fmt: skip
         """``net`` (from --init) turned to predict ``target``: normalisation from the train
-        split, last layer by the least-squares affine map between the normalised old and new
-        targets on the train split (:func:`plenodepth.sparse.model.retarget`)."""
+        split, and the last layer re-mapped by the affine map that best expresses the new
+        normalised target through the old one (:func:`plenodepth.sparse.model.retarget`).
+
+        A metric network trained on one camera reads a stack's disparity as that camera's
+        depth, so its output is ``z_init(q)`` whatever the capture's camera, and ``q`` follows
+        from it through the init camera's optics alone: the map is fitted on the network's own
+        outputs on train stacks and their ``q`` through the init card's camera. (Other cases,
+        or a card without a camera: on the train split's ground truth in both quantities.)"""
         c = net.config
-        old = to_target_space(torch.as_tensor(self.split_targets(self.data.train, c.target)),
-                              c.depth_space).numpy()  # fmt: skip
-        new = to_target_space(torch.as_tensor(self.split_targets(self.data.train, target)),
-                              c.depth_space).numpy()  # fmt: skip
+        init_camera = card.camera
+        if c.target == "metric" and target == "apparent" and isinstance(init_camera, dict):
+            from ..optics import Camera
+
+            # Fitted where the network answers: its own depths on (a sample of) the train
+            # stacks, which lie in its training camera's range, not the data's.
+            rows = np.random.default_rng(0).permutation(len(self.data.train))[:4096]
+            stacks = np.asarray(self.data.train.arrays["stacks"][np.sort(rows)])
+            z, _ = predict_stacks_with_uncertainty(net, stacks, device=str(self.device))
+            z = np.asarray(z, dtype=np.float64)
+            pairs = (z, Camera.from_dict(init_camera).apparent_virtual_depth(z))
+        else:
+            pairs = (self.split_targets(self.data.train, c.target),
+                     self.split_targets(self.data.train, target))  # fmt: skip
+        old, new = (to_target_space(torch.as_tensor(np.asarray(a, dtype=np.float64)),
+                                    c.depth_space).numpy() for a in pairs)  # fmt: skip
         ok = np.isfinite(old) & np.isfinite(new)
         if ok.sum() < 2:
             raise PlenodepthError(f"{self.dataset}: fewer than 2 valid ground-truth depths")
-        mean, std = float(new[ok].mean()), float(max(new[ok].std(), 1e-6))
+        # Normalisation of the new target from the data's own values (per-capture optics).
+        truth = to_target_space(torch.as_tensor(self.split_targets(self.data.train, target)),
+                                c.depth_space).numpy()  # fmt: skip
+        truth = truth[np.isfinite(truth)]
+        mean, std = float(truth.mean()), float(max(truth.std(), 1e-6))
         t_old = (old[ok] - c.target_mean) / c.target_std
         t_new = (new[ok] - mean) / std
         slope, offset = np.polyfit(t_old, t_new, 1)
