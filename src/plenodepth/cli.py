@@ -28,6 +28,7 @@ COMMANDS: tuple[tuple[str, str], ...] = (
     ("stereo-gt", "plenodepth.commands.stereo_gt"),
     ("stacks", "plenodepth.commands.stacks"),
     ("train", "plenodepth.commands.train"),
+    ("adapt", "plenodepth.commands.adapt"),
     ("predict", "plenodepth.commands.predict"),
     ("evaluate", "plenodepth.commands.evaluate"),
     ("benchmark", "plenodepth.commands.benchmark"),
@@ -87,6 +88,8 @@ OUTPUTS: dict[str, Callable[[argparse.Namespace], tuple[Path, str] | None]] = {
     "stereo-gt": lambda a: (Path(a.capture) / "depth_stereo.npy", "file"),
     "stacks": lambda a: (Path(a.out), "dir") if getattr(a, "out", None) else None,
     "train": _train_out,
+    # adapt checks the folder's contents itself (--resume, --force, its own work/ state).
+    "adapt": lambda a: (Path(a.out), "tree"),
     "predict": lambda a: (Path(a.out), "dir"),
     "evaluate": lambda a: (Path(a.out), "dir"),
     "benchmark": lambda a: (Path(a.out), "dir"),
