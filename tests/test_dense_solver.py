@@ -52,11 +52,14 @@ def test_step_edge_between_two_planes_stays_sharp() -> None:
     sol = densify(img, xy, z, np.full(len(z), 0.03), PITCH)
     gt = truth_two_planes(h, w)
     err = np.abs(sol.depth - gt) / gt
-    away = np.abs(np.arange(w) - (w / 2 - 0.5)) > 6
+    # Beyond 3/4 of a lens pitch from the jump both planes are within 3 %.
+    away = np.abs(np.arange(w) - (w / 2 - 0.5)) > 0.75 * PITCH
     assert np.nanmax(err[:, away]) < 0.03
-    # Each row crosses the jump within a few pixels: no halo of in-between depths.
+    # Each row crosses the jump within a few pixels, never a lens pitch: no halo. (The solver
+    # discounts the near side's lenses next to a jump, which look fattened in real captures;
+    # on exact points that moves the edge by up to 2/3 of a pitch.)
     blurred = np.count_nonzero(err > 0.05, axis=1)
-    assert np.median(blurred) <= 2 and blurred.max() <= 6
+    assert np.median(blurred) <= 4 and blurred.max() <= 8
 
 
 def test_jump_without_a_colour_edge_is_kept_from_the_evidence() -> None:
@@ -67,12 +70,12 @@ def test_jump_without_a_colour_edge_is_kept_from_the_evidence() -> None:
     sol = densify(img, xy, z, np.full(len(z), 0.03), PITCH)
     gt = truth_two_planes(h, w)
     err = np.abs(sol.depth - gt) / gt
-    # Outside half a lens pitch of the jump both planes are within 5 %.
-    away = np.abs(np.arange(w) - (w / 2 - 0.5)) > PITCH / 2
-    assert np.nanmax(err[:, away]) < 0.05
+    # Beyond 3/4 of a lens pitch from the jump both planes are within 3 %.
+    away = np.abs(np.arange(w) - (w / 2 - 0.5)) > 0.75 * PITCH
+    assert np.nanmax(err[:, away]) < 0.03
     # The in-between band is narrower than a lens pitch in every row.
     blurred = np.count_nonzero(err > 0.05, axis=1)
-    assert np.median(blurred) <= 3 and blurred.max() < PITCH
+    assert np.median(blurred) <= 4 and blurred.max() < PITCH
 
 
 def test_texture_edges_are_not_copied_into_a_flat_surface() -> None:

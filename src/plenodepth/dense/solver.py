@@ -16,8 +16,15 @@ on the natural image:
    weighted values ``w r`` and their weights ``w = 1 / sigma**2`` are splatted onto the working
    grid and smoothed with the same edge-aware operator; their ratio is the weighted local
    average, bounded by image edges. A texture edge inside a flat surface cannot become a depth
-   step: both sides average points that agree. One robust pass (Cauchy weights on each point's
-   residual to the first solution, in units of its sigma) removes isolated wrong points.
+   step: both sides average points that agree. Two robust passes (Cauchy weights on each
+   point's residual to the previous solution, in units of its sigma) remove isolated wrong
+   points. Lenses on the near side of a jump in the evidence are discounted
+   (:func:`near_side_of_jump`): a lens sees every point within ``mu v / 2`` of it, so those
+   beside a near surface's edge report its depth although their chief ray hits the background
+   (near surfaces look fattened by a lens or two); discounted, the background's own points win
+   on the background's side of the image edge. ``first_order=True`` interpolates local planes
+   (value and gradient per point) instead of values: exact on slanted planes, but noisier on
+   real points (measured 0.4 points of MARE worse on the calibration captures), so off.
 4. **Discontinuities from the sparse evidence.** The guide of the final pass is the image's
    lightness plus the first pass's log inverse depth scaled so that a relative jump of
    ``jump_rel`` is one ``sigma_color``: where neighbouring lenses disagree the guide has an edge
@@ -26,8 +33,9 @@ on the natural image:
    the smoothed weight tells how much evidence reaches a pixel; these three give a raw score
    that :mod:`plenodepth.dense.uncertainty` maps to an expected relative error.
 
-Everything is vectorised (splats by ``np.bincount``, four to five smoother calls at the working
-scale); on a 2048 x 2048 capture the stage takes well under a second on two cores.
+Everything is vectorised (splats by ``np.bincount``, neighbours by one k-d tree query, four
+smoother calls at the working scale); on a 2048 x 2048 capture the stage takes about a second
+on two cores (``benchmarks/eval_dense.py`` measures it against the guided prior + alignment).
 """
 
 from __future__ import annotations
@@ -52,15 +60,25 @@ class SolverConfig:
     #: Half-width (working px) of the box each point is splatted into.
     splat_px: int = 1
     #: Robust passes and the Cauchy scale in units of a point's sigma.
-    robust_iters: int = 1
+    robust_iters: int = 2
     robust_sigmas: float = 3.0
     #: Relative inverse-depth jump that counts as one ``sigma_color`` in the depth guide.
     jump_rel: float = 0.03
     depth_guide: bool = True
     #: Lightness gain in the depth guide (< 1: texture edges are weaker barriers than jumps).
     lightness_gain: float = 0.5
+    #: Occlusion-aware weighting: a point with a neighbour within ``occlusion_pitches`` pitches
+    #: that is farther by more than ``occlusion_jump`` (relative inverse depth) may be a lens
+    #: that sees a nearer surface's edge from beside it; its weight is scaled by
+    #: ``occlusion_weight`` (1: off).
+    occlusion_pitches: float = 2.0
+    occlusion_jump: float = 0.1
+    occlusion_weight: float = 0.1
     #: Weight (relative) and width (pitches) of the image-blind average that fills pixels no
     #: point reaches through the edge-aware smoother.
+    #: Interpolate local planes (first order) instead of values; ridge of their gradients.
+    first_order: bool = False
+    gradient_ridge: float = 0.3
     fallback_weight: float = 1e-3
     fallback_pitches: float = 3.0
 
@@ -172,6 +190,73 @@ def weighted_line_fit(
     return m, b
 
 
+def near_side_of_jump(
+    xy: NDArray[np.float64],
+    inv: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    pitch_px: float,
+    cfg: SolverConfig,
+) -> NDArray[np.bool_]:
+    """Points on the near side of a depth jump in the sparse evidence.
+
+    A lens images a point at virtual depth ``v`` if it lies within ``mu v / 2`` of it, so the
+    lenses beside a near surface's edge see that surface in their micro-images and tend to
+    report its depth although their chief ray hits the background: near surfaces look fattened
+    by a lens or two in the sparse points. Such points have a neighbour within
+    ``occlusion_pitches`` pitches that is farther by more than ``occlusion_jump`` (and by more
+    than three of their sigmas). Returned for down-weighting: true near-side points lose
+    nothing inside their own surface (the weighted average is a ratio), but where they sit on
+    the background's side of the image edge, the background's points win.
+    """
+    from scipy.spatial import cKDTree
+
+    if cfg.occlusion_weight >= 1.0 or len(inv) < 2:
+        return np.zeros(len(inv), bool)
+    k = min(len(inv), 19)  # the lens and its two rings
+    dist, nb = cKDTree(xy).query(xy, k)
+    near = dist <= cfg.occlusion_pitches * pitch_px * 1.05
+    drop = (inv[:, None] - inv[nb]) / inv[:, None]
+    limit = np.maximum(cfg.occlusion_jump, 3.0 * sigma)[:, None]
+    return np.any(near & (drop > limit), axis=1)
+
+
+def local_gradients(
+    xy: NDArray[np.float64],
+    value: NDArray[np.float64],
+    weight: NDArray[np.float64],
+    inv: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    pitch_px: float,
+    cfg: SolverConfig,
+) -> NDArray[np.float64]:
+    """(N, 2) gradient of ``value`` per pixel at each point: a weighted plane through the point's
+    two rings of lenses that lie on its own surface (no jump in ``inv`` beyond
+    ``occlusion_jump`` or three sigmas), shrunk towards zero by a ridge of ``gradient_ridge``
+    (in units of the fit's own weight at one pitch): few or collinear neighbours give a flat
+    plane, not a wild one."""
+    from scipy.spatial import cKDTree
+
+    k = min(len(value), 19)
+    dist, nb = cKDTree(xy).query(xy, k)
+    same = (dist <= 2.1 * pitch_px) & (
+        np.abs(inv[nb] - inv[:, None]) / inv[:, None]
+        <= np.maximum(cfg.occlusion_jump, 3.0 * np.hypot(sigma[nb], sigma[:, None]))
+    )
+    w = weight[nb] * same
+    dx = (xy[nb, 0] - xy[:, None, 0]) / pitch_px
+    dy = (xy[nb, 1] - xy[:, None, 1]) / pitch_px
+    dv = value[nb] - value[:, None]
+    ridge = cfg.gradient_ridge * w.sum(1) + 1e-30
+    a11 = (w * dx * dx).sum(1) + ridge
+    a22 = (w * dy * dy).sum(1) + ridge
+    a12 = (w * dx * dy).sum(1)
+    b1, b2 = (w * dx * dv).sum(1), (w * dy * dv).sum(1)
+    det = a11 * a22 - a12 * a12
+    gx = (a22 * b1 - a12 * b2) / det
+    gy = (a11 * b2 - a12 * b1) / det
+    return np.stack([gx, gy], 1) / pitch_px
+
+
 def _depth_guide(lightness: NDArray[np.uint8], inv: NDArray[np.float32],
                  cfg: SolverConfig) -> NDArray[np.uint8]:  # fmt: skip
     """[lightness, depth, depth]: the depth channel steps by ``sigma_color`` per relative
@@ -249,6 +334,8 @@ def densify(
     xi = np.clip(np.rint((pts[:, 0] + 0.5) * sx - 0.5).astype(np.intp), 0, ww_ - 1)
     yi = np.clip(np.rint((pts[:, 1] + 0.5) * sy - 0.5).astype(np.intp), 0, hw_ - 1)
     weight = 1.0 / sig**2
+    occluding = near_side_of_jump(pts, u, sig, pitch_px, cfg)
+    weight[occluding] *= cfg.occlusion_weight
     weight /= weight.max()
 
     # 2. Base: zero, or the prior aligned to the points.
@@ -268,20 +355,40 @@ def densify(
     resid = u - base[yi, xi]
 
     # 3. Normalised smoothing, robust passes, 4. depth guide.
+    if cfg.first_order:
+        px = np.stack([(pts[:, 0] + 0.5) * sx - 0.5, (pts[:, 1] + 0.5) * sy - 0.5], 1)
+        grad = local_gradients(px, resid, weight, u, sig, pitch_px * sx, cfg)
+        cx, cy = (ww_ - 1) / 2, (hw_ - 1) / 2
+        xs, ys = xi - cx, yi - cy
+        values = np.stack([resid - grad[:, 0] * xs - grad[:, 1] * ys, grad[:, 0], grad[:, 1]], 1)
+        col = (np.arange(ww_, dtype=np.float32) - cx)[None, :]
+        row = (np.arange(hw_, dtype=np.float32) - cy)[:, None]
+
+        def solve(guide_img: NDArray[np.uint8], wts: NDArray[np.float64]) -> tuple[Any, Any]:
+            avg, wsum = normalised_smooth(guide_img, xi, yi, values, wts, cfg)
+            return avg[..., 0] + avg[..., 1] * col + avg[..., 2] * row, wsum
+    else:
+
+        def solve(guide_img: NDArray[np.uint8], wts: NDArray[np.float64]) -> tuple[Any, Any]:
+            avg, wsum = normalised_smooth(guide_img, xi, yi, resid[:, None], wts, cfg)
+            return avg[..., 0], wsum
+
     rw = np.ones_like(u)
     g = guide
-    avg, wsum = normalised_smooth(g, xi, yi, resid[:, None], weight, cfg)
+    field, wsum = solve(g, weight)
     for _ in range(cfg.robust_iters):
-        fit = base[yi, xi] + avg[yi, xi, 0]
+        fit = base[yi, xi] + field[yi, xi]
         r = (u - fit) / u / sig
         rw = 1.0 / (1.0 + (r / cfg.robust_sigmas) ** 2)
         if cfg.depth_guide:
-            g = _depth_guide(lightness, base + avg[..., 0], cfg)
-        avg, wsum = normalised_smooth(g, xi, yi, resid[:, None], weight * rw, cfg)
+            g = _depth_guide(lightness, base + field, cfg)
+        field, wsum = solve(g, weight * rw)
     if cfg.depth_guide and cfg.robust_iters == 0:
-        g = _depth_guide(lightness, base + avg[..., 0], cfg)
-        avg, wsum = normalised_smooth(g, xi, yi, resid[:, None], weight, cfg)
-    inv_work = base + avg[..., 0]
+        g = _depth_guide(lightness, base + field, cfg)
+        field, wsum = solve(g, weight)
+    inv_work = (base + field).astype(np.float32)
+    ref = float(np.median(wsum[yi, xi]))
+    evidence = np.clip(wsum / max(ref, 1e-30), 1e-4, 1.0)
     lo, hi = 0.5 * float(u.min()), 2.0 * float(u.max())
     np.clip(inv_work, lo, hi, out=inv_work)
 
@@ -289,8 +396,6 @@ def densify(
     fit = inv_work[yi, xi].astype(np.float64)
     rel_res2 = ((u - fit) / u) ** 2
     stats, _ = normalised_smooth(g, xi, yi, np.stack([rel_res2, sig], 1), weight * rw, cfg)
-    ref = float(np.median(wsum[yi, xi]))
-    evidence = np.clip(wsum / max(ref, 1e-30), 1e-4, 1.0)
     score = np.hypot(np.sqrt(np.maximum(stats[..., 0], 0.0)), stats[..., 1]) / np.sqrt(evidence)
 
     # Back to full resolution.

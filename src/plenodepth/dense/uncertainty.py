@@ -15,7 +15,7 @@ by linear interpolation in log score (constant beyond the ends). They were measu
 :mod:`plenodepth.dense.fusion` (none used by the evaluation): every valid pixel binned by
 deciles of its score, each entry the bin's mean absolute relative error against the exact
 ``depth_gt``, made non-decreasing. The raw score came out close to calibrated already (0.06 ->
-0.04 measured, 0.18 -> 0.18, 1.19 -> 0.41: it overstates the error only where almost no
+0.04 measured, 0.19 -> 0.17, 1.03 -> 0.39: it overstates the error only where almost no
 evidence arrives, where errors saturate). ``benchmarks/eval_dense.py`` checks the calibration on
 held-out captures (predicted against measured mean error per decile).
 """
@@ -26,8 +26,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 #: Raw score (bin medians) and the mean absolute relative error measured in each bin.
-SCORE_TABLE = (0.060, 0.068, 0.080, 0.099, 0.128, 0.184, 0.245, 0.344, 0.600, 1.193)
-ERROR_TABLE = (0.040, 0.056, 0.077, 0.098, 0.122, 0.181, 0.229, 0.262, 0.340, 0.413)
+SCORE_TABLE = (0.061, 0.071, 0.081, 0.102, 0.134, 0.188, 0.239, 0.329, 0.568, 1.030)
+ERROR_TABLE = (0.043, 0.053, 0.072, 0.085, 0.110, 0.171, 0.209, 0.257, 0.341, 0.385)
 
 
 def calibrate_score(score: NDArray[np.floating]) -> NDArray[np.float32]:
