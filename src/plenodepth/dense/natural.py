@@ -20,6 +20,7 @@ then one lookup per *cell*, broadcast over its pixels, and one 4-channel ``cv2.r
 ones, which samples the interpolation weight with the colour). Blocks of 64 cells (tiles of about
 8 x 8 lenses) go through all 19 slots in cache-sized arrays and run in threads; a (cell, slot)
 pair whose lens cannot reach the cell is skipped. No loop runs per lens or per pixel.
+:func:`render_natural_torch` is the same computation in torch, for a GPU.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import functools
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -220,6 +222,62 @@ def render_natural(
         list(pool.map(render_block, range(0, len(acc), _BLOCK)))
     rgb = np.take(acc.reshape(-1, 4)[:, :3], cells.source, axis=0)
     return rgb.reshape(h, w, 3)
+
+
+def render_natural_torch(
+    image: Any,
+    grid: MicrolensGrid,
+    camera: Camera,
+    lens_virtual_depth: NDArray[np.floating],
+    border_px: float | None = None,
+    focus_sigma_px: float = 1.0,
+    device: str = "cuda",
+) -> NDArray[np.float32]:
+    """:func:`render_natural` as torch operations on ``device`` (a GPU; any torch device works).
+
+    The same cell layout, weights and candidate slots, all cells of a slot at once, sampled by
+    ``grid_sample`` (bilinear, border clamped, like ``cv2.remap`` with ``BORDER_REPLICATE``).
+    ``image`` is a numpy ``(H, W, 3)`` array or a tensor. Returns numpy ``(H, W, 3)`` float32;
+    it matches :func:`render_natural` to float rounding (tests compare them on the CPU).
+    """
+    import torch
+    from torch.nn.functional import grid_sample
+
+    dev = torch.device(device)
+    img = torch.as_tensor(image, dtype=torch.float32, device=dev)
+    h, w = int(img.shape[0]), int(img.shape[1])
+    k_lens, sharp, radius = _lens_terms(grid, camera, lens_virtual_depth, border_px,
+                                        focus_sigma_px)  # fmt: skip
+    cells = _cells(grid)
+    reachable = torch.as_tensor(_reachable(cells, radius / k_lens), device=dev)
+    members = torch.as_tensor(cells.members, dtype=torch.int64, device=dev)
+    tables = [
+        torch.as_tensor(np.append(np.asarray(a, np.float32), np.float32(0.0)), device=dev)
+        for a in (grid.centres[:, 0], grid.centres[:, 1], k_lens, sharp)
+    ]
+    xs = torch.tensor(cells.x, device=dev)  # copies (the layout is read-only)
+    ys = torch.tensor(cells.y, device=dev)
+    # (1, 4, H, W): RGB plus ones, as in the numpy renderer.
+    img4 = torch.cat([img, torch.ones_like(img[..., :1])], dim=-1).permute(2, 0, 1)[None]
+    to_grid_x, to_grid_y = 2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)
+    acc = torch.zeros((4, *xs.shape), dtype=torch.float32, device=dev)
+    neg_inv_r2 = -1.0 / (radius * radius)
+    for k in range(len(_CANDIDATES)):
+        use = reachable[:, k]
+        lens = torch.where(use, members[:, k], -1)
+        cx, cy, kk, sh = (t[lens][:, None] for t in tables)
+        ex = (xs - cx) * kk
+        ey = (ys - cy) * kk
+        weight = ((ex * ex + ey * ey) * neg_inv_r2 + 1.0).clamp_min(0.0).square() * sh
+        where = torch.stack([(ex + cx) * to_grid_x - 1.0, (ey + cy) * to_grid_y - 1.0], dim=-1)
+        sample = grid_sample(img4, where[None], mode="bilinear", padding_mode="border",
+                             align_corners=True)[0]  # fmt: skip
+        acc += sample * weight
+    den = acc[3]
+    den = torch.where(den > 1e-6, den, torch.full_like(den, float("inf")))
+    rgb = (acc[:3] / den).reshape(3, -1).T
+    source = torch.tensor(cells.source, device=dev)
+    return rgb[source].reshape(h, w, 3).cpu().numpy()
 
 
 def _lens_terms(

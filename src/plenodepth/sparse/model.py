@@ -241,31 +241,70 @@ class MicrolensDepthNet(nn.Module):
     def _encode(self, x: torch.Tensor) -> torch.Tensor:
         cost = self.sweep(x) if self.sweep is not None else None  # reads the raw [0, 1] stack
         fast = self._fast_inference() and cost is None and self.config.parallel_encoders == "none"
+        if fast:
+            return self._encode_fast(x)
         if self.config.input_norm == "stack":
             std, mean = torch.std_mean(x, dim=(1, 2, 3), keepdim=True)
             scale = 1.0 / (std + STACK_NORM_EPS)
-            if fast:  # standardise straight into the channels-last layout the convolutions want
-                out = torch.empty_like(x, memory_format=torch.channels_last)
-                x = torch.addcmul(-mean * scale, x, scale, out=out)
-            else:
-                x = (x - mean) * scale
+            x = (x - mean) * scale
         if cost is not None:
             x = torch.cat([x, cost], dim=1)
         if self.config.parallel_encoders == "none":
-            if not fast:
-                return self.encoder(x)
-            # Inference: batch norm folded into the convolutions, channels-last memory (about
-            # 20 % faster in oneDNN here); same map to float rounding.
-            x = x.contiguous(memory_format=torch.channels_last)
-            for w, b, stride in self._folded_encoder():
-                x = torch.relu(torch.nn.functional.conv2d(x, w, b, stride=stride, padding=1))
-            return x
+            return self.encoder(x)
         crops = x.unflatten(1, (self.config.n_members, 3))
         feats = [
             self.encoders[0 if len(self.encoders) == 1 else k](crops[:, k])
             for k in range(self.config.n_members)
         ]
         return torch.cat(feats, dim=1)
+
+    def _encode_fast(self, x: torch.Tensor) -> torch.Tensor:
+        """Inference encoder: batch norm folded into the convolutions, channels-last memory
+        (about 20 % faster in oneDNN here), the stack standardisation folded into the first
+        convolution; the same map as the modules to float rounding.
+
+        Standardising is affine per stack and the first convolution linear, so
+        ``conv((x - m) s) = s conv(x) - s m conv(1)``, where ``conv(1)``, the response to a
+        constant stack (zero padding included), is cached with the folded weights: the
+        21-channel input is never rewritten. Mean and spread come from one sum and one norm
+        per stack (float64 where they cancel); a channels-last input (``StackBatch`` built
+        with ``channels_last=True``) is read in place.
+        """
+        layers = self._folded_encoder()
+        x = x.contiguous(memory_format=torch.channels_last)
+        conv = torch.nn.functional.conv2d
+        w, b, stride = layers[0]
+        if self.config.input_norm == "stack":
+            flat = x.permute(0, 2, 3, 1).reshape(len(x), -1)  # a view of channels-last memory
+            n = flat.shape[1]
+            total = flat.sum(dim=1).double()
+            squares = torch.linalg.vector_norm(flat, dim=1).double().square()
+            mean = total / n
+            var = ((squares - total * mean) / (n - 1)).clamp_min(0.0)
+            scale = (1.0 / (var.sqrt() + STACK_NORM_EPS)).float().view(-1, 1, 1, 1)
+            shift = (mean.float().view(-1, 1, 1, 1) * scale) * self._constant_response()
+            y = conv(x, w, None, stride=stride, padding=1)
+            y.mul_(scale).sub_(shift).add_(b.view(1, -1, 1, 1))
+        else:
+            y = conv(x, w, b, stride=stride, padding=1)
+        x = torch.relu_(y)
+        for w, b, stride in layers[1:]:
+            x = torch.relu_(conv(x, w, b, stride=stride, padding=1))
+        return x
+
+    def _constant_response(self) -> torch.Tensor:
+        """The folded first convolution (no bias) of a stack of ones, ``(1, C, h, w)``."""
+        layers = self._folded_encoder()
+        cached = getattr(self, "_ones_cache", None)
+        if cached is not None and cached[0] is layers:
+            return cached[1]
+        w, _, stride = layers[0]
+        size = self.config.size
+        ones = torch.ones(1, w.shape[1], size, size, dtype=w.dtype, device=w.device)
+        with torch.no_grad():
+            response = torch.nn.functional.conv2d(ones, w, None, stride=stride, padding=1)
+        self._ones_cache = (layers, response)
+        return response
 
     def forward_normalised(self, x: torch.Tensor) -> torch.Tensor:
         """Normalised prediction ``(N, C, S, S)`` (what the loss sees): channel 0 is ``t``;
@@ -359,11 +398,14 @@ class MicrolensDepthNet(nn.Module):
         """Each decoder layer restricted to the centre pixel's cone as one affine map
         ``(M, b, relu)`` between flattened ``(C, rows, cols)`` windows, batch norm folded in.
 
-        ``M`` is the transposed convolution applied to the unit basis of its input window (the
-        same weights, so the same map), sliced to the output rows the next layer reads. A
-        3 x 3 transposed convolution on a 2-5 pixel window is a poor fit for oneDNN (about
-        1 GFLOP/s here); one matrix product per layer runs at BLAS speed. Cached until a weight
-        or a batch-norm statistic changes.
+        ``M`` is the transposed convolution's matrix on its input window: each kernel tap's
+        ``(in, out)`` weight block placed where that tap sends an input pixel (input row ``i``
+        to output row ``i s - 1 + k``, padding 1), for the output rows the next layer reads; the
+        same map as applying the layer to the unit basis, built without running it. A 3 x 3
+        transposed convolution on a 2-5 pixel window is a poor fit for oneDNN (about 1 GFLOP/s
+        here); one matrix product per layer runs at BLAS speed (per-tap products of only the
+        nonzero blocks, a quarter of the multiply-adds, measured twice as slow). Cached until a
+        weight or a batch-norm statistic changes.
         """
         key = self._cache_key(self.decoder)
         cached = getattr(self, "_centre_cache", None)
@@ -375,16 +417,15 @@ class MicrolensDepthNet(nn.Module):
             for i, (lo, hi, olo, ohi) in enumerate(self._centre_windows()):
                 layer = self.decoder[i]
                 conv = layer if isinstance(layer, nn.ConvTranspose2d) else layer[0]
-                s, n_in, c_in = strides[i], hi - lo + 1, conv.in_channels
-                eye = torch.eye(c_in * n_in * n_in, dtype=conv.weight.dtype,
-                                device=conv.weight.device).view(-1, c_in, n_in, n_in)  # fmt: skip
-                y = torch.nn.functional.conv_transpose2d(eye, conv.weight, None, stride=s)
-                a, b = olo - lo * s + 1, ohi - lo * s + 1  # full-output index of rows olo..ohi
-                if b >= y.shape[-1]:  # rows past the last input only get the bias (padding)
-                    extra = b + 1 - y.shape[-1]
-                    y = torch.nn.functional.pad(y, (0, extra, 0, extra))
-                y = y[:, :, a : b + 1, a : b + 1]
-                n_out = b - a + 1
+                s, n_in, n_out = strides[i], hi - lo + 1, ohi - olo + 1
+                weight = conv.weight  # (in, out, 3, 3)
+                y = weight.new_zeros(weight.shape[0], n_in, n_in, weight.shape[1], n_out, n_out)
+                land = [(a, k, (lo + a) * s - 1 + k - olo) for a in range(n_in) for k in range(3)]
+                land = [(a, k, o) for a, k, o in land if 0 <= o < n_out]
+                for a, ky, oy in land:
+                    for b, kx, ox in land:
+                        y[:, a, b, :, oy, ox] += weight[:, :, ky, kx]
+                y = y.flatten(0, 2)
                 bias = conv.bias if conv.bias is not None else torch.zeros_like(y[0, :, 0, 0])
                 if isinstance(layer, nn.ConvTranspose2d):
                     scale, shift, relu = torch.ones_like(bias), bias, False
@@ -408,7 +449,7 @@ class MicrolensDepthNet(nn.Module):
         for m, b, relu in self._centre_maps():
             x = torch.addmm(b, x, m)
             if relu:
-                x = torch.relu(x)
+                x = torch.relu_(x)
         return x
 
     def centre_prediction(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
