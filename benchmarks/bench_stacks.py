@@ -35,18 +35,14 @@ import numpy as np
 from plenodepth.calibration import Calibration
 from plenodepth.grid import MicrolensGrid
 from plenodepth.optics import Camera
-from plenodepth.stacks import (
-    crop_centre_offsets,
-    demosaic,
-    flower_stacks,
+from plenodepth.stacks import demosaic, flower_stacks, stack_lenses, texture_score
+from plenodepth.stacks.crops import crop_centre_offsets, stack_scale, to_uint8
+from plenodepth.stacks.demosaic import (
+    compare_demosaicers,
     lens_labels,
     lens_mask,
-    stack_lenses,
-    stack_scale,
-    texture_score,
-    to_uint8,
+    synthetic_plenoptic,
 )
-from plenodepth.stacks.demosaic import compare_demosaicers, synthetic_plenoptic
 
 
 def best_of(fn: Any, repeat: int) -> float:

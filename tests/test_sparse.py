@@ -507,7 +507,8 @@ def test_trainer_augments_with_the_exported_augmentation(
     TrainConfig.augmentation, whose default is Augmentation() (what StackDataset uses)."""
     import plenodepth.stacks as stacks
     from plenodepth.sparse import train as train_module
-    from plenodepth.stacks import Augmentation, StackDataset
+    from plenodepth.stacks import StackDataset
+    from plenodepth.stacks.dataset import Augmentation
 
     assert train_module.augment_stacks is stacks.augment_stacks
     assert not hasattr(train_module, "_augment")

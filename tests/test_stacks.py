@@ -17,26 +17,31 @@ from plenodepth.optics import Camera
 from plenodepth.stacks import (
     CANONICAL_PITCH_PX,
     StackBatch,
-    antialias_sigma,
     capture_stacks,
-    cfa_channels,
-    crop_centre_offsets,
-    crop_footprint,
-    cv2_bayer_code,
     demosaic,
-    demosaic_guided,
-    demosaic_opencv,
     extract_crops,
     flower_stacks,
-    lens_classes,
-    lens_mask,
     stack_lenses,
-    stack_scale,
     stack_targets,
     texture_score,
+)
+from plenodepth.stacks.crops import (
+    antialias_sigma,
+    crop_centre_offsets,
+    crop_footprint,
+    stack_scale,
     to_uint8,
 )
-from plenodepth.stacks.demosaic import compare_demosaicers, synthetic_plenoptic
+from plenodepth.stacks.demosaic import (
+    cfa_channels,
+    compare_demosaicers,
+    cv2_bayer_code,
+    demosaic_guided,
+    demosaic_opencv,
+    lens_classes,
+    lens_mask,
+    synthetic_plenoptic,
+)
 
 CAMERA = Camera.preset("r5-like")
 R_MI = CAMERA.micro_image_radius_px
@@ -106,7 +111,7 @@ def test_guided_never_mixes_touching_micro_images() -> None:
     grid = small_grid()
     rng = np.random.default_rng(3)
     colours = rng.uniform(0.1, 0.9, (len(grid), 3)).astype(np.float32)
-    from plenodepth.stacks import lens_labels
+    from plenodepth.stacks.demosaic import lens_labels
 
     labels = lens_labels(grid)
     ok = labels >= 0
@@ -473,7 +478,7 @@ def test_lens_mask_from_grid_radius_and_border() -> None:
     mask = lens_mask(None, grid, radius_px=9.0)
     centres = grid.centres
     ys, xs = np.nonzero(mask)
-    from plenodepth.stacks import lens_labels
+    from plenodepth.stacks.demosaic import lens_labels
 
     lab = lens_labels(grid)[ys, xs]
     d = np.hypot(xs - centres[lab, 0], ys - centres[lab, 1])

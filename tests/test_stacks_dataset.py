@@ -15,18 +15,15 @@ from plenodepth.capture import Capture
 from plenodepth.errors import PlenodepthError
 from plenodepth.optics import Camera
 from plenodepth.stacks import (
-    Augmentation,
     BuildConfig,
     StackDataset,
-    augment_stacks,
     build_dataset,
     capture_stacks,
-    gather_batch,
     load_dataset_info,
     load_split_arrays,
-    split_captures,
     stack_targets,
 )
+from plenodepth.stacks.dataset import Augmentation, augment_stacks, gather_batch, split_captures
 from plenodepth.stacks.demosaic import synthetic_plenoptic
 
 CAMERA = Camera.preset("r5-like")

@@ -111,7 +111,8 @@ def estimate_virtual_depth(
     ``image_rgb_float`` is ``(H, W, 3)`` RGB or ``(H, W)`` luminance on the grid's pixel grid,
     in any linear scale (ZNCC is gain invariant), e.g. :func:`plenodepth.stacks.demosaic` output.
     """
-    from ..stacks import crop_footprint, extract_crops, stack_lenses, stack_scale, texture_score
+    from ..stacks import extract_crops, stack_lenses, texture_score
+    from ..stacks.crops import crop_footprint, stack_scale
 
     cfg = config or GeometricConfig()
     times: dict[str, float] = {}
