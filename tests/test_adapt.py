@@ -183,7 +183,12 @@ def test_refusals_are_one_line(
     assert isinstance(out, Path)
     assert "--resume" in error(_argv(inputs, out, "--epochs", "2"))
     err = error(_argv(inputs, out, "--epochs", "3", "--resume"))
-    assert "epochs" in err and "--force" in err
+    assert "--epochs 2, not 3" in err and "--force" in err
+    other = tmp_path / "other.json"
+    save_calibration(Calibration.for_camera(Camera.preset("r29-like")), other)
+    argv = _argv(inputs, out, "--epochs", "2", "--resume")
+    argv[argv.index("--camera") + 1] = str(other)
+    assert "another camera calibration" in error(argv)
     foreign = tmp_path / "mine"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")

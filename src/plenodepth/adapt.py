@@ -41,6 +41,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import hashlib
+import json
 import math
 import os
 import shutil
@@ -311,20 +312,20 @@ class _Run:
     def _check_settings(self, old: dict[str, Any]) -> None:
         """A resumed run must have the settings it started with (its captures, stacks and
         checkpoint were made with them)."""
+        fix = "resume with the options it started with, or pass --force to start over"
         for key in sorted(set(old) | set(self.settings)):
             a, b = old.get(key), self.settings.get(key)
             if a == b:
                 continue
-            if isinstance(a, dict) and isinstance(b, dict):
-                sub = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-                what = f"{key}.{sub[0]}" if sub else key
-                a, b = (a.get(sub[0]), b.get(sub[0])) if sub else (a, b)
-            else:
-                what = key
-            raise PlenodepthError(
-                f"{self.state_path}: this run was started with {what} = {_short(a)}, not "
-                f"{_short(b)}; resume with the same options, or pass --force to start over"
-            )
+            if key == "config" and isinstance(a, dict) and isinstance(b, dict):
+                name = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))[0]
+                raise PlenodepthError(
+                    f"{self.state_path}: this run was started with --{name.replace('_', '-')} "
+                    f"{_short(a.get(name))}, not {_short(b.get(name))}; {fix}"
+                )
+            what = {"calibration": "another camera calibration", "crop_px": "another crop",
+                    "base_sha256": "another base model"}.get(key, f"another {key}")  # fmt: skip
+            raise PlenodepthError(f"{self.state_path}: this run was started with {what}; {fix}")
 
     def _remove_own(self) -> None:
         """--force: remove what adapt writes (work/, the model, the manifest), nothing else."""
@@ -495,8 +496,6 @@ def train_step(
     if not resume and out.exists():  # died before its first checkpoint: start it afresh
         shutil.rmtree(out)
     if resume:
-        import json
-
         with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
             meta = json.loads((out / "checkpoints" / "last.json").read_text(encoding="utf-8"))
             done = int(meta["trainer"]["epoch"]) + 1
@@ -655,12 +654,12 @@ def adapt(
         raise PlenodepthError(
             f"the base model {base_path} lies inside {out}; choose another output path"
         )
-    settings = {
+    settings = json.loads(json.dumps({  # as the state file will hold it (lists, not tuples)
         "config": {k: v for k, v in config.to_dict().items() if k not in _RUNTIME},
         "crop_px": list(crop),
         "calibration": calib.to_dict(),
         "base_sha256": _sha256(base_path),
-    }
+    }))  # fmt: skip
     run = _Run(out, settings, resume, force)
     say = functools.partial(_say, progress)
     say(f"adapt: camera {cam.name} ({where}), {crop[0]}x{crop[1]} crop, base "

@@ -34,7 +34,7 @@ captures, the stack set and the last training checkpoint are kept; the options m
 same); --force starts over. Use the result with `plenodepth predict CAPTURE --model
 MODEL_DIR/model.safetensors`.
 
-The defaults take about 10-15 minutes on 2 CPU cores (most of it rendering and training).
+The defaults take 6-8 minutes on 2 busy CPU cores (about a third rendering, the rest training).
 
 examples:
   plenodepth adapt --camera calibration.json --out models/my-camera
