@@ -1,7 +1,7 @@
 """The calibration tables of plenodepth.dense.fusion and plenodepth.dense.uncertainty.
 
 Runs the shipped network and the geometric baseline on the calibration captures (random r5-like
-scenes, seeds 92000-92005, and Motorcycle RGB-D placements, seeds 94000-94001, 768 x 768, 8 rays
+scenes, seeds 92000-92011, and Motorcycle RGB-D placements, seeds 94000-94004, 768 x 768, 8 rays
 per pixel; eval_dense.py never uses these seeds) and prints ONE JSON line with
 
 * ``network``: mean absolute relative error per decile of the predicted uncertainty (all lenses
@@ -29,7 +29,8 @@ from _dense_common import capture_for, rel_error  # noqa: E402
 
 from plenodepth.pipeline import Pipeline, PipelineConfig  # noqa: E402
 
-CALIBRATION = [("random", s) for s in range(92000, 92006)] + [("rgbd", s) for s in (94000, 94001)]
+CALIBRATION = [("random", s) for s in range(92000, 92012)]
+CALIBRATION += [("rgbd", s) for s in range(94000, 94005)]
 
 
 def binned(x: np.ndarray, err: np.ndarray, n_bins: int, monotone: bool) -> dict[str, list]:

@@ -10,16 +10,20 @@ Calibration
 -----------
 The tables below map each method's own number to ``sigma`` by linear interpolation (constant
 beyond the ends). They were measured by ``python benchmarks/calibrate_dense.py --stage sparse``
-on 8 simulated r5-like 768 x 768 captures that no evaluation uses (random scenes, seeds
-92000-92005, and ``simulate --rgbd`` Motorcycle placements, seeds 94000-94001; 8 rays per pixel,
+on 17 simulated r5-like 768 x 768 captures that no evaluation uses (random scenes, seeds
+92000-92011, and ``simulate --rgbd`` Motorcycle placements, seeds 94000-94004; 8 rays per pixel,
 shipped weights): every lens with a finite depth was binned by deciles (network, all lenses) or
 octiles (geometric, kept lenses) of its number, and each bin's mean absolute relative error
 against the exact ``depth_gt`` is the table entry at the bin's median.
 
 * Network: errors are heavy-tailed, so the mean lies above the predicted scale at the confident
-  end (0.054 at a predicted 0.015) and close to it elsewhere; lenses the filter drops (predicted
-  > 0.11) still carry their 0.22-0.46 expected error and enter the solver with that weight.
-* Geometric: its score ranks errors (mean 0.24 at the lowest octile, 0.06 at the highest), but
+  end (0.053 at a predicted 0.018) and close to it elsewhere; lenses the filter drops (predicted
+  > 0.1) still carry their 0.17-0.45 expected error and enter the solver with that weight. One
+  failure the predicted uncertainty misses: kept lenses on the background side within 8 px of a
+  nearer surface are off by a median -22 % (they see the near surface's edge in their
+  micro-images; predicted 0.05), which :func:`plenodepth.dense.solver.near_side_of_jump`
+  handles.
+* Geometric: its score ranks errors (mean 0.20 at the lowest octile, 0.04 at the highest), but
   on textureless surfaces it can be confidently wrong (a whole face off by 35 % in one of the
   calibration captures). Fusion therefore trusts a geometric point only where it agrees with
   the network at the same lens (see :func:`fuse`).
@@ -35,11 +39,11 @@ from numpy.typing import NDArray
 from ..sparse_depth import SparseDepth
 
 #: Network: predicted relative uncertainty -> expected absolute relative error.
-NETWORK_PREDICTED = (0.015, 0.030, 0.039, 0.049, 0.066, 0.094, 0.133, 0.20, 0.33, 0.60)
-NETWORK_ERROR = (0.054, 0.060, 0.063, 0.086, 0.124, 0.189, 0.220, 0.304, 0.379, 0.462)
+NETWORK_PREDICTED = (0.018, 0.026, 0.034, 0.041, 0.050, 0.068, 0.103, 0.154, 0.258, 0.462)
+NETWORK_ERROR = (0.053, 0.052, 0.053, 0.060, 0.076, 0.109, 0.171, 0.220, 0.329, 0.449)
 #: Geometric: matching score -> expected absolute relative error (kept lenses).
-GEOMETRIC_SCORE = (0.10, 0.21, 0.26, 0.32, 0.36, 0.41, 0.48, 0.60)
-GEOMETRIC_ERROR = (0.244, 0.243, 0.173, 0.140, 0.125, 0.106, 0.136, 0.061)
+GEOMETRIC_SCORE = (0.122, 0.194, 0.252, 0.306, 0.360, 0.417, 0.493, 0.602)
+GEOMETRIC_ERROR = (0.195, 0.196, 0.150, 0.115, 0.097, 0.083, 0.072, 0.037)
 #: A method without any per-point reliability (e.g. a network without the uncertainty head).
 DEFAULT_SIGMA = 0.10
 #: Points closer than this (relative, in multiples of the combined sigma) count as agreeing.

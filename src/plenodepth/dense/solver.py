@@ -21,8 +21,12 @@ on the natural image:
    points. Lenses on the near side of a jump in the evidence are discounted
    (:func:`near_side_of_jump`): a lens sees every point within ``mu v / 2`` of it, so those
    beside a near surface's edge report its depth although their chief ray hits the background
-   (near surfaces look fattened by a lens or two); discounted, the background's own points win
-   on the background's side of the image edge. ``first_order=True`` interpolates local planes
+   (near surfaces look fattened by a lens or two: on the calibration captures the kept lenses
+   within 8 px of a nearer surface read a median 22 % too near while predicting 5 %). The
+   discount applies to the first pass only; the robust passes then restore the discounted
+   points that agree with the first solution at their own pixel (true near-side lenses) and
+   keep down-weighting those that do not (fattened ones, on the background's side of the image
+   edge). ``first_order=True`` interpolates local planes
    (value and gradient per point) instead of values: exact on slanted planes, but noisier on
    real points (measured 0.4 points of MARE worse on the calibration captures), so off.
 4. **Discontinuities from the sparse evidence.** The guide of the final pass is the image's
@@ -74,6 +78,10 @@ class SolverConfig:
     occlusion_pitches: float = 2.0
     occlusion_jump: float = 0.1
     occlusion_weight: float = 0.1
+    #: Discount only in the first pass: the robust passes then restore the discounted points
+    #: that agree with the first solution at their own pixel (true near-side lenses) and keep
+    #: down-weighting those that do not (fattened ones, on the background's side of the edge).
+    occlusion_verify: bool = True
     #: Weight (relative) and width (pitches) of the image-blind average that fills pixels no
     #: point reaches through the edge-aware smoother.
     #: Interpolate local planes (first order) instead of values; ridge of their gradients.
@@ -334,9 +342,10 @@ def densify(
     xi = np.clip(np.rint((pts[:, 0] + 0.5) * sx - 0.5).astype(np.intp), 0, ww_ - 1)
     yi = np.clip(np.rint((pts[:, 1] + 0.5) * sy - 0.5).astype(np.intp), 0, hw_ - 1)
     weight = 1.0 / sig**2
-    occluding = near_side_of_jump(pts, u, sig, pitch_px, cfg)
-    weight[occluding] *= cfg.occlusion_weight
     weight /= weight.max()
+    occluding = near_side_of_jump(pts, u, sig, pitch_px, cfg)
+    first = weight.copy()
+    first[occluding] *= cfg.occlusion_weight
 
     # 2. Base: zero, or the prior aligned to the points.
     info: dict[str, Any] = {"scale": f, "work_size": [ww_, hw_], "points": int(len(u))}
@@ -375,7 +384,9 @@ def densify(
 
     rw = np.ones_like(u)
     g = guide
-    field, wsum = solve(g, weight)
+    field, wsum = solve(g, first)
+    if not cfg.occlusion_verify:
+        weight = first
     for _ in range(cfg.robust_iters):
         fit = base[yi, xi] + field[yi, xi]
         r = (u - fit) / u / sig
@@ -385,7 +396,7 @@ def densify(
         field, wsum = solve(g, weight * rw)
     if cfg.depth_guide and cfg.robust_iters == 0:
         g = _depth_guide(lightness, base + field, cfg)
-        field, wsum = solve(g, weight)
+        field, wsum = solve(g, first)
     inv_work = (base + field).astype(np.float32)
     ref = float(np.median(wsum[yi, xi]))
     evidence = np.clip(wsum / max(ref, 1e-30), 1e-4, 1.0)

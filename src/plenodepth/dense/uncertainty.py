@@ -11,11 +11,11 @@ Calibration
 -----------
 :data:`SCORE_TABLE` / :data:`ERROR_TABLE` map the score to the expected absolute relative error
 by linear interpolation in log score (constant beyond the ends). They were measured by
-``python benchmarks/calibrate_dense.py`` on the 8 calibration captures of
+``python benchmarks/calibrate_dense.py`` on the 17 calibration captures of
 :mod:`plenodepth.dense.fusion` (none used by the evaluation): every valid pixel binned by
 deciles of its score, each entry the bin's mean absolute relative error against the exact
-``depth_gt``, made non-decreasing. The raw score came out close to calibrated already (0.06 ->
-0.04 measured, 0.19 -> 0.17, 1.03 -> 0.39: it overstates the error only where almost no
+``depth_gt``, made non-decreasing. The raw score came out close to calibrated already (0.056 ->
+0.032 measured, 0.16 -> 0.15, 0.96 -> 0.36: it overstates the error only where almost no
 evidence arrives, where errors saturate). ``benchmarks/eval_dense.py`` checks the calibration on
 held-out captures (predicted against measured mean error per decile).
 """
@@ -26,8 +26,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 #: Raw score (bin medians) and the mean absolute relative error measured in each bin.
-SCORE_TABLE = (0.061, 0.071, 0.081, 0.102, 0.134, 0.188, 0.239, 0.329, 0.568, 1.030)
-ERROR_TABLE = (0.043, 0.053, 0.072, 0.085, 0.110, 0.171, 0.209, 0.257, 0.341, 0.385)
+SCORE_TABLE = (0.056, 0.061, 0.068, 0.077, 0.092, 0.116, 0.158, 0.219, 0.360, 0.965)
+ERROR_TABLE = (0.032, 0.036, 0.050, 0.062, 0.080, 0.103, 0.148, 0.193, 0.243, 0.362)
 
 
 def calibrate_score(score: NDArray[np.floating]) -> NDArray[np.float32]:
