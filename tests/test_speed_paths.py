@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from plenodepth.colour import _srgb8_direct, _srgb8_tables, linear_to_srgb8
 
@@ -28,3 +29,38 @@ def test_srgb8_fast_path_equals_direct_formula() -> None:
     small = image[:3, :3]  # below the table path's size: the formula itself
     np.testing.assert_array_equal(linear_to_srgb8(small), _srgb8_direct(small))
     assert linear_to_srgb8(image.astype(np.float64)).dtype == np.uint8
+
+
+@pytest.fixture(scope="module")
+def plenoptic() -> tuple:
+    from plenodepth.grid import MicrolensGrid
+    from plenodepth.stacks.demosaic import synthetic_plenoptic
+
+    grid = MicrolensGrid(image_size=(160, 120), pitch_px=14.3, reference_px=(7.1, 6.4),
+                         rotation_rad=0.02, lens_border_px=1.0)  # fmt: skip
+    raw, white, _ = synthetic_plenoptic(grid, 6.5, seed=1)
+    return grid, raw, white
+
+
+@pytest.mark.parametrize("case", ["default", "seams", "all", "no-white", "no-grid", "vignetted"])
+def test_guided_demosaic_torch_matches_numpy_on_cpu(plenoptic: tuple, case: str) -> None:
+    pytest.importorskip("torch")
+    from plenodepth.stacks.demosaic import demosaic_guided, demosaic_guided_torch, lens_mask
+
+    grid, raw, white = plenoptic
+    # "seams" and "all" reach pixels whose window spans two lens classes, "all" also the dark
+    # gaps, where the 3x3 window has no weighted sample and the 5x5 fallback runs.
+    args = {
+        "default": (white, grid, None, True),
+        "seams": (white, grid, lens_mask(white, None), True),
+        "all": (white, grid, np.ones(raw.shape, bool), True),
+        "no-white": (None, grid, None, True),
+        "no-grid": (white, None, np.ones(raw.shape, bool), True),
+        "vignetted": (white, grid, None, False),
+    }[case]
+    w, g, m, dev = args
+    ref = demosaic_guided(raw, w, g, m, devignette=dev)
+    out = demosaic_guided_torch(raw, w, g, m, devignette=dev, device="cpu")
+    assert out.shape == ref.shape and out.dtype == np.float32
+    assert np.count_nonzero(ref) > 0.3 * ref.size
+    np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-6)

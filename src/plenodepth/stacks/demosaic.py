@@ -27,7 +27,10 @@ white image weights every sample, so gaps count nothing and dark rim samples lit
 raw/white is smooth where raw itself is steep, and dividing by the white devignettes. The result
 is exact at a CFA sample of its own channel, written inside the disc mask (:func:`lens_mask`:
 white above 20 % of its local maximum, strictly inside the lens cell, minus ``lens_border_px``)
-and 0 elsewhere.
+and 0 elsewhere. Inside that mask every 3x3 window lies in one lens cell, so each channel is
+computed as one plain convolution; only pixels of a custom mask whose window spans two classes,
+and rim pixels that fall back to a 5x5 kernel, are convolved per class (a gather of their taps).
+:func:`demosaic_guided_torch` runs the same on a torch device.
 
 Measured (``benchmarks/bench_stacks.py``, tests; RMSE in fractions of full scale, 2 px rims):
 on a synthetic plenoptic image with the r5-like disc radius, guided with the white's per-pixel
@@ -484,6 +487,101 @@ def demosaic_guided(
     if white is not None and not devignette:
         out *= relative_vignetting(white, pattern, peaks)[..., None]
     return _finish(out, level, keep_dtype, raw.dtype)
+
+
+def demosaic_guided_torch(
+    raw: NDArray[Any],
+    white: NDArray[Any] | None,
+    grid: MicrolensGrid | None = None,
+    mask: NDArray[np.bool_] | None = None,
+    pattern: str = "RGGB",
+    bit_depth: int | None = None,
+    devignette: bool = True,
+    device: str = "cuda",
+) -> NDArray[np.float32]:
+    """:func:`demosaic_guided` (float32 output) with its convolutions and per-class gathers
+    as torch operations on ``device``; the white's peaks and mask (per white image, not per
+    shot) stay in numpy. Matches :func:`demosaic_guided` to float rounding (tests compare
+    them on the CPU)."""
+    import torch
+    from torch.nn.functional import conv2d, pad
+
+    _check_mosaic(raw)
+    if white is None and grid is None and mask is None:
+        raise ValueError("guided demosaicing needs a white image, a grid or a mask")
+    if white is not None and white.shape != raw.shape:
+        raise ValueError(f"white shape {white.shape} differs from raw {raw.shape}")
+    peaks = white_peaks(white, pattern) if white is not None else np.ones(3, dtype=np.float32)
+    if mask is None:
+        mask = _lens_mask(white, grid, pattern, peaks=peaks if white is not None else None)
+    if mask.shape != raw.shape:
+        raise ValueError(f"mask shape {mask.shape} differs from raw {raw.shape}")
+    level = white_level(raw.dtype, bit_depth)
+    h, w = raw.shape
+    dev = torch.device(device)
+    data = torch.as_tensor(raw.astype(np.float32), device=dev)
+    guide = (torch.as_tensor(white.astype(np.float32), device=dev) if white is not None
+             else torch.ones((h, w), dtype=torch.float32, device=dev))  # fmt: skip
+    cfa = torch.as_tensor(cfa_channels((h, w), pattern), device=dev)
+    chans = torch.arange(3, device=dev)[:, None, None]
+    # (2, 3, H, W): each channel's samples of the raw and of the guide, zero elsewhere.
+    planes = torch.stack([torch.where(cfa == chans, x, 0.0) for x in (data, guide)])
+    sites = _cfa_sites(pattern)
+    kernels = torch.stack([torch.as_tensor(_K_G if len(sites[c]) == 2 else _K_RB)
+                           for c in range(3)])[:, None].to(dev)  # fmt: skip
+
+    def convolve(k: Any) -> Any:
+        r = k.shape[-1] // 2
+        return conv2d(pad(planes, (r, r, r, r), mode="reflect"), k, groups=3)
+
+    num, den = convolve(kernels)  # (3, H, W) each
+    mask_t = torch.as_tensor(mask, device=dev)
+    classes = lens_classes(grid) if grid is not None else None
+    cls_t = torch.as_tensor(classes.astype(np.int64), device=dev) if classes is not None else None
+
+    def class_convolution(c: int, pixels: Any, kernel: NDArray[np.float32]) -> list[Any]:
+        r = kernel.shape[0] // 2
+        dy, dx = np.nonzero(kernel)
+        taps = torch.as_tensor(kernel[dy, dx], device=dev)
+        py, px = pixels // w, pixels % w
+        yy = (py[:, None] + torch.as_tensor(dy - r, device=dev)[None]).abs()
+        yy = torch.where(yy >= h, 2 * (h - 1) - yy, yy) if h > 1 else torch.zeros_like(yy)
+        xx = (px[:, None] + torch.as_tensor(dx - r, device=dev)[None]).abs()
+        xx = torch.where(xx >= w, 2 * (w - 1) - xx, xx) if w > 1 else torch.zeros_like(xx)
+        same = cls_t[yy, xx] == cls_t[py, px][:, None]
+        weight = torch.where(same, taps, 0.0)
+        return [(planes[i, c][yy, xx] * weight).sum(dim=1) for i in (0, 1)]
+
+    if cls_t is not None:
+        mixed = torch.as_tensor(np.flatnonzero(mask & ~_class_uniform(grid)), device=dev)
+    wide_all = None
+    out = torch.zeros((3, h, w), dtype=torch.float32, device=dev)
+    for c in range(3):
+        n_c, d_c = num[c].reshape(-1), den[c].reshape(-1)
+        kernel = _K_G if len(sites[c]) == 2 else _K_RB
+        if cls_t is not None and len(mixed):
+            n_c[mixed], d_c[mixed] = class_convolution(c, mixed, kernel)
+        eps = float(np.float32(1e-6) * peaks[c])
+        thin = torch.nonzero((mask_t & ~(den[c] > eps)).reshape(-1))[:, 0]
+        if len(thin):
+            if cls_t is not None:
+                n_c[thin], d_c[thin] = class_convolution(c, thin, _K_WIDE)
+            else:
+                if wide_all is None:
+                    k = torch.as_tensor(_K_WIDE, device=dev)[None, None].expand(3, 1, 5, 5)
+                    wide_all = convolve(k.contiguous())
+                n_c[thin] = wide_all[0, c].reshape(-1)[thin]
+                d_c[thin] = wide_all[1, c].reshape(-1)[thin]
+        ok = mask_t & (den[c] > eps)
+        if cls_t is not None:
+            ok &= cls_t >= 0
+        ratio = torch.where(ok, num[c] / torch.where(ok, den[c], 1.0), 0.0)
+        out[c] = ratio * float(peaks[c] / np.float32(level))
+    rgb = out.permute(1, 2, 0)
+    if white is not None and not devignette:
+        vignetting = torch.as_tensor(relative_vignetting(white, pattern, peaks), device=dev)
+        rgb = rgb * vignetting[..., None]
+    return rgb.contiguous().cpu().numpy()
 
 
 # --------------------------------------------------------------------------- entry point
