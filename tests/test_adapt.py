@@ -76,13 +76,17 @@ def adapted(inputs: dict[str, Path]) -> dict[str, object]:
     captures = _mtimes(work, "*/**/scene_*/capture.json")
     stacks = (work / "stacks" / "dataset.json").stat().st_mtime_ns
     (work / "held_back" / "scene_0000" / "capture.json").unlink()  # a capture left unfinished
+    staging = work / "held_back" / ".scene_0000.x.partial"  # what a killed write leaves
+    staging.mkdir()
+    (staging / "raw.png").write_bytes(b"")
     rc_resumed = main(_argv(inputs, out, "--epochs", "2", "--resume"))
     after = _mtimes(work, "*/**/scene_*/capture.json")
     stacks_after = (work / "stacks" / "dataset.json").stat().st_mtime_ns
     checkpoint = (work / "run" / "checkpoints" / "last.safetensors").stat().st_mtime_ns
     return {"out": out, "rc_interrupted": rc_interrupted, "state": state, "captures": captures,
             "captures_after": after, "stacks_rebuilt": stacks_after != stacks,
-            "rc_resumed": rc_resumed, "checkpoint": checkpoint}  # fmt: skip
+            "rc_resumed": rc_resumed, "checkpoint": checkpoint,
+            "staging_left": staging.exists()}  # fmt: skip
 
 
 def test_interrupted_run_resumes_where_it_stopped(adapted: dict[str, object]) -> None:
@@ -97,7 +101,7 @@ def test_interrupted_run_resumes_where_it_stopped(adapted: dict[str, object]) ->
     assert len(before) == 4 and before.keys() == after.keys()
     redone = [k for k in before if before[k] != after[k]]
     assert redone == ["held_back/scene_0000/capture.json"]  # only the missing capture
-    assert not adapted["stacks_rebuilt"]
+    assert not adapted["stacks_rebuilt"] and not adapted["staging_left"]
     out = adapted["out"]
     assert isinstance(out, Path)
     history = (out / "work" / "run" / "metrics.csv").read_text().splitlines()

@@ -294,6 +294,8 @@ class _Run:
             state = {"format": STATE_FORMAT, "version": STATE_VERSION,
                      "settings": self.settings, "seconds": {}, "sessions": 1}  # fmt: skip
         self.work.mkdir(parents=True, exist_ok=True)
+        for tmp in sorted(self.work.rglob(".*.partial")):  # staging left by a killed session
+            shutil.rmtree(tmp, ignore_errors=True)
         self._write_manifest([f"{WORK}/{STATE}"])
         self.save(state)
         return state
