@@ -61,6 +61,8 @@ class SolverConfig:
     #: Fast global smoother: smoothness ``lambda`` and ``sigma_color`` (8-bit guide units).
     smoothness: float = 100.0
     sigma_color: float = 4.0
+    #: Point weights ``sigma ** -weight_power`` (2: inverse variance).
+    weight_power: float = 2.0
     #: Half-width (working px) of the box each point is splatted into.
     splat_px: int = 1
     #: Robust passes and the Cauchy scale in units of a point's sigma.
@@ -341,7 +343,7 @@ def densify(
     lightness = np.ascontiguousarray(cv2.cvtColor(guide, cv2.COLOR_RGB2LAB)[..., 0])
     xi = np.clip(np.rint((pts[:, 0] + 0.5) * sx - 0.5).astype(np.intp), 0, ww_ - 1)
     yi = np.clip(np.rint((pts[:, 1] + 0.5) * sy - 0.5).astype(np.intp), 0, hw_ - 1)
-    weight = 1.0 / sig**2
+    weight = sig ** (-cfg.weight_power)
     weight /= weight.max()
     occluding = near_side_of_jump(pts, u, sig, pitch_px, cfg)
     first = weight.copy()
