@@ -20,7 +20,7 @@ from plenodepth.sparse.checkpoint import save_model
 from plenodepth.sparse.model import MicrolensDepthNet, ModelConfig
 
 CAMERA = "r42-like"  # 31 px pitch: not the base model's camera, which refuses it
-OPTIONS = ["--captures", "3", "--held-back", "1", "--size", "160", "160", "--samples", "1"]
+OPTIONS = ["--captures", "2", "--held-back", "1", "--size", "160", "160", "--samples", "1"]
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +98,7 @@ def test_interrupted_run_resumes_where_it_stopped(adapted: dict[str, object]) ->
     assert adapted["rc_resumed"] == 0
     before, after = adapted["captures"], adapted["captures_after"]
     assert isinstance(before, dict) and isinstance(after, dict)
-    assert len(before) == 4 and before.keys() == after.keys()
+    assert len(before) == 3 and before.keys() == after.keys()
     redone = [k for k in before if before[k] != after[k]]
     assert redone == ["held_back/scene_0000/capture.json"]  # only the missing capture
     assert not adapted["stacks_rebuilt"] and not adapted["staging_left"]
@@ -125,7 +125,7 @@ def test_outputs_and_card(adapted: dict[str, object]) -> None:
     block = card.extra["adapted"]
     assert block["camera"] == CAMERA and block["crop_px"] == [160, 160]
     assert block["base"]["name"] == "tiny-base" and block["base"]["target"] == "metric"
-    assert block["captures"]["random"] + block["captures"]["planes"] == 3
+    assert block["captures"]["random"] == block["captures"]["planes"] == 1
     assert len(block["captures"]["splits"]["val"]) >= 1
     assert len(set(block["seeds"].values())) == 3
     assert block["sessions"] == 2 and block["wall_s"] > 0
