@@ -7,8 +7,8 @@ time. Prints ONE JSON line: per-stage seconds for both, the total ratio, and the
 sparse MARE of both (the speed work must not change the numbers).
 
 ``python benchmarks/bench_pipeline.py [--capture DIR] [--size 2048 2048] [--baseline REV]
-[--repeats 2] [--prior guided]``. Without ``--capture`` it renders one r5-like scene of
-``--size`` (8 samples per pixel) into a temporary folder first.
+[--repeats 2] [--prior guided] [--dense align|solver]``. Without ``--capture`` it renders one
+r5-like scene of ``--size`` (8 samples per pixel) into a temporary folder first.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from plenodepth.pipeline import PipelineConfig, run_pipeline
 from plenodepth.metrics import depth_metrics
 cap = load_capture(sys.argv[1])
 t1 = time.perf_counter()
-res = run_pipeline(cap, PipelineConfig(prior=sys.argv[2], device="cpu"))
+res = run_pipeline(cap, PipelineConfig(prior=sys.argv[2], device="cpu", **json.loads(sys.argv[3])))
 t2 = time.perf_counter()
 sp = res.sparse
 g = sp.gt_at(cap.depth_gt)
@@ -58,10 +58,12 @@ def _worktree(rev: str) -> Path:
     return path
 
 
-def _run(src: Path, capture: Path, prior: str) -> dict[str, object]:
+def _run(
+    src: Path, capture: Path, prior: str, extra: dict[str, str] | None = None
+) -> dict[str, object]:
     env = dict(os.environ, PYTHONPATH=str(src))
     done = subprocess.run(
-        [sys.executable, "-c", CHILD, str(capture), prior],
+        [sys.executable, "-c", CHILD, str(capture), prior, json.dumps(extra or {})],
         check=True, capture_output=True, text=True, env=env,
     )  # fmt: skip
     line = next(x for x in done.stdout.splitlines() if x.startswith("RESULT "))
@@ -99,18 +101,25 @@ def main() -> None:
     ap.add_argument("--baseline", default="35ebf2b", help="baseline commit (default 35ebf2b)")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--prior", default="guided")
+    ap.add_argument(
+        "--dense", default=None, choices=("align", "solver"),
+        help="this tree's dense method (default: its own default); the baseline predates "
+        "the choice and always aligns the prior (align: the same computation as the baseline)",
+    )  # fmt: skip
     args = ap.parse_args()
+    extra = {"dense": args.dense} if args.dense else {}
     with tempfile.TemporaryDirectory() as tmp:
         capture = args.capture or _render(tuple(args.size), Path(tmp) / "capture")
         base_src = _worktree(args.baseline) / "src"
         runs: dict[str, list[dict[str, object]]] = {"baseline": [], "current": []}
         for _ in range(args.repeats):
             runs["baseline"].append(_run(base_src, capture, args.prior))
-            runs["current"].append(_run(REPO / "src", capture, args.prior))
+            runs["current"].append(_run(REPO / "src", capture, args.prior, extra))
         base, cur = _fastest(runs["baseline"]), _fastest(runs["current"])
     print(json.dumps({
         "bench": "pipeline", "capture": str(args.capture or f"r5-like {args.size}"),
-        "prior": args.prior, "repeats": args.repeats, "cpu_count": os.cpu_count(),
+        "prior": args.prior, "dense": args.dense or "default", "repeats": args.repeats,
+        "cpu_count": os.cpu_count(),
         "baseline_rev": args.baseline, "baseline": base, "current": cur,
         "speedup_shot": float(base["shot_s"]) / float(cur["shot_s"]),  # type: ignore[arg-type]
     }))  # fmt: skip
