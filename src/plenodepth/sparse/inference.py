@@ -35,8 +35,19 @@ _OPTICS_RTOL = 0.01
 
 
 def default_model_path() -> Path:
-    """The shipped weights for the r5-like camera."""
-    return Path(str(resources.files("plenodepth") / "weights" / f"{DEFAULT_MODEL}.safetensors"))
+    """The shipped default weights."""
+    return shipped_model_path(DEFAULT_MODEL)
+
+
+def shipped_model_path(name: str) -> Path:
+    """``plenodepth/weights/NAME.safetensors`` (whether or not it exists)."""
+    return Path(str(resources.files("plenodepth") / "weights" / f"{name}.safetensors"))
+
+
+def shipped_model_names() -> tuple[str, ...]:
+    """Names of the networks that ship with plenodepth (``--model NAME`` takes them)."""
+    folder = Path(str(resources.files("plenodepth") / "weights"))
+    return tuple(sorted(p.stem for p in folder.glob("*.safetensors")))
 
 
 #: A model as the inference functions take it: a path, an already loaded ``(net, card)`` pair
@@ -54,6 +65,8 @@ def resolve_model(
         net, card = model
         return net, ModelCard.coerce(card)
     path = default_model_path() if model is None else Path(model)
+    if model is not None and not path.exists() and str(model) in shipped_model_names():
+        path = shipped_model_path(str(model))  # a shipped network by name
     if model is None and not path.is_file():
         raise ModelError(
             f"{path}: the shipped default weights are missing from this installation; "
