@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib
+
 import numpy as np
 import pytest
 
@@ -64,3 +66,38 @@ def test_guided_demosaic_torch_matches_numpy_on_cpu(plenoptic: tuple, case: str)
     assert out.shape == ref.shape and out.dtype == np.float32
     assert np.count_nonzero(ref) > 0.3 * ref.size
     np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-6)
+
+
+def test_stages_dispatch_to_torch_off_the_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``device`` other than the CPU sends demosaic_capture and render_natural to their torch
+    twins (faked here on the CPU: no GPU in CI); the results match the numpy stages."""
+    pytest.importorskip("torch")
+    from plenodepth.dense import natural
+    from plenodepth.optics import Camera
+    from plenodepth.simulate import Scene, render_capture
+    from plenodepth.stacks import demosaic_capture
+
+    cam = Camera.preset("r5-like").with_sensor(96, 80)
+    cap = render_capture(Scene.slanted_plane(0.6, tilt_x_deg=10.0), cam, samples=1, seed=1)
+    ref_image = demosaic_capture(cap)
+    v = np.full(cap.grid.n_lenses, 3.0)
+    ref_natural = natural.render_natural(ref_image, cap.grid, cam, v)
+    calls: list[str] = []
+
+    def spy(name: str, module: object) -> None:
+        real = getattr(module, name)
+
+        def wrapped(*args: object, **kwargs: object) -> np.ndarray:
+            calls.append(name)
+            return real(*args, **kwargs)
+
+        monkeypatch.setattr(module, name, wrapped)
+
+    monkeypatch.setattr(natural, "_on_accelerator", lambda device: True)
+    spy("render_natural_torch", natural)
+    spy("demosaic_guided_torch", importlib.import_module("plenodepth.stacks.demosaic"))
+    image = demosaic_capture(cap, device="cpu")
+    np.testing.assert_allclose(image, ref_image, rtol=1e-5, atol=1e-6)
+    out = natural.render_natural(ref_image, cap.grid, cam, v, device="cpu")
+    assert calls == ["demosaic_guided_torch", "render_natural_torch"]
+    np.testing.assert_allclose(out, ref_natural, atol=1e-4)

@@ -119,7 +119,7 @@ def _noting(notes: list[str]) -> Iterator[None]:
 
 
 def natural_stage(
-    capture: Capture, image: NDArray[np.float32], sparse: SparseDepth
+    capture: Capture, image: NDArray[np.float32], sparse: SparseDepth, device: str = "cpu"
 ) -> NDArray[np.uint8]:
     """Total-focus image from the raw, patch sizes from the sparse virtual depths."""
     from .dense.natural import fill_virtual_depth, render_natural
@@ -131,7 +131,7 @@ def natural_stage(
     v[sparse.lens_index[ok]] = camera.virtual_depth(sparse.z_m[ok])
     v = fill_virtual_depth(grid, v, np.isfinite(v))
     v = np.clip(v, 1.05, 50.0)  # k(v) must stay a demagnification
-    return linear_to_srgb8(render_natural(image, grid, camera, v))
+    return linear_to_srgb8(render_natural(image, grid, camera, v, device=device))
 
 
 def align_stage(
@@ -348,7 +348,8 @@ class Shot:
         """The demosaiced, devignetted raw every stage reads."""
         from .stacks import demosaic_capture
 
-        return self.stage("demosaic", lambda: demosaic_capture(self.capture))
+        device = self.pipeline.device
+        return self.stage("demosaic", lambda: demosaic_capture(self.capture, device=device))
 
     def stacks(self, rings: int) -> Any:
         """Every complete flower stack of ``rings`` rings (a ``plenodepth.stacks.StackBatch``)."""
@@ -399,7 +400,8 @@ class Shot:
         """Total-focus image, patch sizes from the source's sparse virtual depths."""
         return self.stage(
             f"natural:{source}",
-            lambda: natural_stage(self.capture, self.image(), self.sparse(source)),
+            lambda: natural_stage(self.capture, self.image(), self.sparse(source),
+                                  self.pipeline.device),
         )
 
     def prior(self, source: str = "network") -> NDArray[np.float32]:

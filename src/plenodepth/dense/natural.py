@@ -148,14 +148,19 @@ def render_natural(
     lens_virtual_depth: NDArray[np.floating],
     border_px: float | None = None,
     focus_sigma_px: float = 1.0,
+    device: str | None = None,
 ) -> NDArray[np.float32]:
     """Total-focus image ``(H, W, 3)`` float32 from a devignetted RGB raw ``(H, W, 3)``.
 
     ``lens_virtual_depth`` is one virtual depth per grid lens (fill gaps first with
     :func:`fill_virtual_depth`). ``border_px`` is the micro-image rim to ignore (default: the
     grid's ``lens_border_px`` + 1 px, since the rim is vignetted and mixes with the gap).
-    Pixels no lens sees come out as 0.
+    Pixels no lens sees come out as 0. A torch ``device`` other than the CPU (``"cuda"``) runs
+    :func:`render_natural_torch` there; None or ``"cpu"``: numpy and OpenCV.
     """
+    if device is not None and _on_accelerator(device):
+        return render_natural_torch(image, grid, camera, lens_virtual_depth, border_px,
+                                    focus_sigma_px, device=device)  # fmt: skip
     img = np.ascontiguousarray(image, dtype=np.float32)
     h, w = img.shape[:2]
     k_lens, sharp, radius = _lens_terms(grid, camera, lens_virtual_depth, border_px,
@@ -278,6 +283,15 @@ def render_natural_torch(
     rgb = (acc[:3] / den).reshape(3, -1).T
     source = torch.tensor(cells.source, device=dev)
     return rgb[source].reshape(h, w, 3).cpu().numpy()
+
+
+def _on_accelerator(device: str) -> bool:
+    """Whether ``device`` names a torch device other than the CPU (torch imported only then)."""
+    if device == "cpu" or device.startswith("cpu:"):
+        return False
+    import torch
+
+    return torch.device(device).type != "cpu"
 
 
 def _lens_terms(

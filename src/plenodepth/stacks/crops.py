@@ -454,12 +454,14 @@ def texture_score(
 
 # --------------------------------------------------------------------------- capture -> stacks
 def demosaic_capture(
-    capture: Capture, method: DemosaicMethod = "auto"
+    capture: Capture, method: DemosaicMethod = "auto", device: str | None = None
 ) -> NDArray[np.float32]:
     """The capture's raw image as float32 RGB in [0, 1], devignetted when it has a white image.
 
     Mosaics go through :func:`plenodepth.stacks.demosaic` (guided by the white image and the grid
     under ``"auto"``); an already-RGB raw is scaled by its white level and divided by an RGB white.
+    A torch ``device`` other than the CPU (``"cuda"``) runs the guided demosaic's convolutions
+    there (:func:`plenodepth.stacks.demosaic.demosaic_guided_torch`).
     """
     raw = capture.raw
     grid = capture.grid
@@ -468,6 +470,15 @@ def demosaic_capture(
         if capture.white is not None:
             rgb = devignette(rgb, capture.white)
         return rgb
+    if device is not None and method in ("auto", "guided"):
+        from ..dense.natural import _on_accelerator
+
+        if _on_accelerator(device):
+            from .demosaic import demosaic_guided_torch
+
+            return demosaic_guided_torch(raw, capture.white, grid, None, capture.bayer_pattern,
+                                         capture.bit_depth, capture.white is not None,
+                                         device=device)  # fmt: skip
     return demosaic(
         raw, capture.white, method, capture.bit_depth, pattern=capture.bayer_pattern, grid=grid
     )
