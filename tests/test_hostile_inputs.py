@@ -1053,7 +1053,9 @@ def test_force_replaces_a_legacy_output_keeping_user_files(world: World, tmp_pat
     out = tmp_path / "out"
     argv = predict(world, world.capture, out)
     assert main(argv) == 0
-    (out / MANIFEST).unlink()  # as 0.1.0 wrote it
+    (out / MANIFEST).unlink()  # as 0.1.0 wrote it: no manifest, no uncertainty map
+    for name in ("depth_uncertainty.npy", "depth_uncertainty_preview.png"):
+        (out / name).unlink()
     (out / "thesis.tex").write_text("precious")
     assert "thesis.tex" not in (legacy_listing(out) or [])
     assert main([*argv, "--force"]) == 0

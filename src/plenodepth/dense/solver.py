@@ -53,8 +53,9 @@ from numpy.typing import NDArray
 
 @dataclass(frozen=True)
 class SolverConfig:
-    """Settings of :func:`densify` (defaults chosen on the calibration captures, see
-    ``benchmarks/eval_dense.py``)."""
+    """Settings of :func:`densify`. The defaults were compared only on the calibration captures
+    (seeds 92000-92011, RGB-D 94000-94004; ``benchmarks/calibrate_dense.py``), never on the
+    held-out ones ``benchmarks/eval_dense.py`` scores."""
 
     #: Micro-image pitch in working pixels (sets the working scale; >= the full resolution).
     work_pitch_px: float = 12.0
@@ -84,11 +85,11 @@ class SolverConfig:
     #: that agree with the first solution at their own pixel (true near-side lenses) and keep
     #: down-weighting those that do not (fattened ones, on the background's side of the edge).
     occlusion_verify: bool = True
-    #: Weight (relative) and width (pitches) of the image-blind average that fills pixels no
-    #: point reaches through the edge-aware smoother.
     #: Interpolate local planes (first order) instead of values; ridge of their gradients.
     first_order: bool = False
     gradient_ridge: float = 0.3
+    #: Weight (relative) and width (pitches) of the image-blind average that fills pixels no
+    #: point reaches through the edge-aware smoother.
     fallback_weight: float = 1e-3
     fallback_pitches: float = 3.0
 
