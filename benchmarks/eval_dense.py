@@ -7,6 +7,7 @@ default 93000 + i), none used to choose or calibrate anything (the calibration c
 JSON line: one block per set (``random``, ``rgbd``) and one for the timing, pooled over pixels:
 
 * ``sparse_kept``: MARE / delta1 of the kept lenses and their coverage (share of lenses);
+  ``geometric_kept``: the same for the geometric baseline (Table I's competitor);
 * ``nn_fill``: a nearest-neighbour fill of the kept lenses (no image guidance);
 * ``current``: today's dense stage (guided prior + Theil-Sen, ``--dense align``);
 * ``solver`` / ``solver_fused``: the dense solver on the network's points / fused with the
@@ -81,8 +82,8 @@ class Pool:
 def evaluate_set(kind: str, seeds: list[int], args: argparse.Namespace) -> dict[str, object]:
     pipe = Pipeline(PipelineConfig(prior="guided", device="cpu"))
     pools = {m: Pool() for m in METHODS}
-    zs, gs = [], []
-    lens_total = lens_kept = 0
+    zs, gs, geo_z, geo_g = [], [], [], []
+    lens_total = lens_kept = geo_kept = 0
     pred_unc, meas_err = [], []
     band_share = []
     for seed in seeds:
@@ -102,6 +103,10 @@ def evaluate_set(kind: str, seeds: list[int], args: argparse.Namespace) -> dict[
         sol = shot.solver("network", "sparse")
         pools["solver"].add(sol.depth, gt, band)
         pools["solver_fused"].add(shot.solver("network", "fused").depth, gt, band)
+        geo = shot.sparse("geometric").selected()
+        geo_z.append(geo.z_m)
+        geo_g.append(geo.gt_at(gt))
+        geo_kept += len(geo)
         err, ok = rel_error(sol.depth, gt)
         ok &= np.isfinite(sol.uncertainty)
         pred_unc.append(sol.uncertainty[ok])
@@ -113,6 +118,9 @@ def evaluate_set(kind: str, seeds: list[int], args: argparse.Namespace) -> dict[
                         "coverage": round(lens_kept / max(lens_total, 1), 4)},
         "edge_band_share": round(float(np.mean(band_share)), 4),
     }  # fmt: skip
+    geo_m = depth_metrics(np.concatenate(geo_z), np.concatenate(geo_g))
+    out["geometric_kept"] = {"mare": round(geo_m["mare"], 4), "delta1": round(geo_m["delta1"], 4),
+                             "coverage": round(geo_kept / max(lens_total, 1), 4)}  # fmt: skip
     out.update({m: pools[m].result() for m in METHODS})
     out["uncertainty"] = uncertainty_check(np.concatenate(pred_unc), np.concatenate(meas_err))
     res: dict = out  # the method blocks, untyped
