@@ -362,8 +362,11 @@ def flower_stacks(
     needed, position = np.unique(members, return_inverse=True)
     scale = stack_scale(grid.pitch_px, target_pitch_px)
     crops = extract_crops(image, grid.centres[needed], size, sampling, scale)  # each lens once
-    stacks = np.take(crops, position.reshape(members.shape), axis=0)  # (N, K, 3, S, S)
     n, k = members.shape
+    stacks = np.empty((n, k, *crops.shape[1:]), dtype=crops.dtype)  # (N, K, 3, S, S)
+    # mode="clip" writes straight into ``stacks`` (the default "raise" goes through a buffer,
+    # twice the copying); the indices come from np.unique and are all valid.
+    np.take(crops, position.reshape(members.shape), axis=0, out=stacks, mode="clip")
     return stacks.reshape(n, k * 3, size, size), lens_index
 
 
