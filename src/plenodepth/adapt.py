@@ -89,7 +89,10 @@ class AdaptConfig:
     """Options of :func:`adapt` (the flags of ``plenodepth adapt``)."""
 
     #: Training captures (train + val) of the camera, and held-back captures to score on.
-    captures: int = 24
+    #: 64 (about 22k training stacks at the default crop) took 16 min on 2 busy cores and
+    #: scored better than 24 (6 min) on the same held-back r12-a captures (virtual-depth error
+    #: 5.5 % at 54 % coverage, against 6.5 % at 48 %).
+    captures: int = 64
     held_back: int = 6
     #: Share of the training captures in the planes layout (textured planes over the range).
     planes_fraction: float = 0.25
