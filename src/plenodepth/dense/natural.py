@@ -175,7 +175,7 @@ def render_natural(
     neg_inv_r2 = np.float32(-1.0 / (radius * radius))
     # RGB plus a channel of ones: one 4-channel remap (OpenCV's fast path) samples the colour
     # and, in channel 3, the interpolation weight that the normalisation divides by.
-    img4 = cv2.merge([*cv2.split(img), np.ones((h, w), np.float32)])
+    img4 = cv2.cvtColor(img, cv2.COLOR_RGB2RGBA)  # alpha 1.0 for float images
     acc = np.zeros((*cells.x.shape, 4), np.float32)
 
     def render_block(start: int) -> None:
@@ -225,8 +225,9 @@ def render_natural(
     n_threads = max(1, min(os.cpu_count() or 1, 4))
     with ThreadPoolExecutor(n_threads) as pool:
         list(pool.map(render_block, range(0, len(acc), _BLOCK)))
-    rgb = np.take(acc.reshape(-1, 4)[:, :3], cells.source, axis=0)
-    return rgb.reshape(h, w, 3)
+    # Whole 16-byte rows gather faster than 12-byte slices of them; OpenCV drops channel 3.
+    rgba = np.take(acc.reshape(-1, 4), cells.source, axis=0).reshape(h, w, 4)
+    return cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB)
 
 
 def render_natural_torch(
