@@ -571,7 +571,11 @@ def score_held_back(
                        disable=not progress, file=sys.stderr):  # fmt: skip
         cap = load_capture(folder)
         camera = cap.camera
-        assert camera is not None and cap.depth_gt is not None
+        if camera is None or cap.depth_gt is None:
+            raise PlenodepthError(
+                f"{folder}: scoring needs the capture's optics (a calibration.json camera "
+                "block) and its ground truth (depth_gt.npy)"
+            )
         shot = pipe.shot(cap, str(folder))
         for key in models:
             if key in refused:
