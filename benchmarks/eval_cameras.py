@@ -41,7 +41,7 @@ from plenodepth.errors import ModelError
 from plenodepth.grid import MicrolensGrid
 from plenodepth.io import write_png
 from plenodepth.metrics import depth_metrics
-from plenodepth.optics import Camera
+from plenodepth.optics import Camera, designed_camera
 from plenodepth.pipeline import Pipeline, PipelineConfig
 from plenodepth.simulate.dataset import simulate_dataset
 from plenodepth.stacks.crops import CANONICAL_PITCH_PX
@@ -53,19 +53,11 @@ SEED = 93000
 def unseen_calibration(side_canonical: int) -> Calibration:
     """The ``unseen`` camera (see the module docs) on a crop of ``side_canonical / 23.5``
     pitches."""
-    pitch_px, pixel_mm, focal_mm, f_number = 27.7, 0.0048, 35.0, 3.2
-    far_mm, v_i = 1200.0, (2.9, 1.9, 4.6)
-    ratio = pitch_px * pixel_mm * f_number / focal_mm * 1.03  # B / D, micro-images just apart
-    b_img = focal_mm * far_mm / (far_mm - focal_mm)
-    d = b_img / (1.0 + 2.0 * ratio)
-    b = ratio * d
+    pitch_px = 27.7
     side = int(round(side_canonical * pitch_px / CANONICAL_PITCH_PX))
-    cam = Camera(
-        name="unseen", focal_length_mm=focal_mm, f_number=f_number, mla_distance_mm=d,
-        sensor_distance_mm=b, pitch_mm=pitch_px * pixel_mm * d / (d + b),
-        lens_focal_lengths_mm=tuple(b * v / (v - 1.0) for v in v_i),  # type: ignore[arg-type]
-        pixel_size_mm=pixel_mm, width_px=side, height_px=side,
-    )  # fmt: skip
+    # 35 mm f/3.2, 4.8 um pixels, micro-images 3 % apart, 1.2 m at v = 2, lens types shuffled.
+    cam = designed_camera("unseen", (side, side), 0.0048, pitch_px, 35.0, 3.2, 1.2,
+                          (2.9, 1.9, 4.6), spacing=1.03)  # fmt: skip
     cx, cy = cam.principal_point_px
     grid = MicrolensGrid.for_camera(
         cam, reference_px=(cx + 0.31 * pitch_px, cy - 0.17 * pitch_px),

@@ -429,7 +429,7 @@ def _r12_a() -> Camera:
     )
 
 
-def _designed(
+def designed_camera(
     name: str,
     sensor_px: tuple[int, int],
     pixel_mm: float,
@@ -438,12 +438,17 @@ def _designed(
     f_number: float,
     far_m: float,
     lens_v: tuple[float, float, float] = (2.29, 3.20, 5.33),
+    *,
+    spacing: float = 1.0,
+    lens_depth_ranges: tuple[tuple[float, float], ...] | None = None,
 ) -> Camera:
-    """A camera designed like a Raytrix: micro-images just touch at the working f-number
-    (``R = mu / 2``, so ``B / D = mu s N / F``), the main lens focused so that ``far_m`` sits at
-    the total covering plane ``v = 2``, and the r5-like lens types."""
+    """A camera designed like a Raytrix: micro-images of pitch ``pitch_px`` just touch at the
+    working f-number (``R = mu / 2``, so ``B / D = mu s N / F``; ``spacing`` scales that ratio:
+    above 1 they are a little apart, below 1 they overlap), the main lens focused so that
+    ``far_m`` sits at the total covering plane ``v = 2`` (``D + 2 B`` is its image distance), and
+    lens types that focus virtual depths ``lens_v`` (default the r5-like types)."""
     b_img = focal_mm * far_m * 1e3 / (far_m * 1e3 - focal_mm)  # image distance of far_m
-    ratio = pitch_px * pixel_mm * f_number / focal_mm  # B / D
+    ratio = pitch_px * pixel_mm * f_number / focal_mm * spacing  # B / D
     d = b_img / (1.0 + 2.0 * ratio)  # b_img = D + 2 B
     b = ratio * d
     return Camera(
@@ -457,6 +462,7 @@ def _designed(
         pixel_size_mm=pixel_mm,
         width_px=sensor_px[0],
         height_px=sensor_px[1],
+        lens_depth_ranges=lens_depth_ranges,
     )
 
 
@@ -464,14 +470,14 @@ def _r29_like() -> Camera:
     # The real R29 geometry (KAI-29050 sensor, 6576 x 4384 at 5.5 um; micro-image diameter
     # 38.3738 px in two real R29 calibration files) with a stated design for the optics: a 50 mm
     # f/2.8 lens focused so that 3 m sits at v = 2, B 0.59 mm (its lens types span 0.67-2.9 m).
-    return _designed("r29-like", (6576, 4384), 0.0055, 38.3738, 50.0, 2.8, 3.0)
+    return designed_camera("r29-like", (6576, 4384), 0.0055, 38.3738, 50.0, 2.8, 3.0)
 
 
 def _r42_like() -> Camera:
     # The real R42 sensor size (7716 x 5360, a full-frame-sized 42 MP sensor: 4.5 um pixels
     # assumed) with a stated design: 31 px micro-images, a 35 mm f/2.8 lens focused so that
     # 1.5 m sits at v = 2.
-    return _designed("r42-like", (7716, 5360), 0.0045, 31.0, 35.0, 2.8, 1.5)
+    return designed_camera("r42-like", (7716, 5360), 0.0045, 31.0, 35.0, 2.8, 1.5)
 
 
 _PRESETS = {"r5-like": _r5_like, "r12-a": _r12_a, "r29-like": _r29_like, "r42-like": _r42_like}

@@ -33,7 +33,7 @@ import numpy as np
 from ..calibration import Calibration
 from ..envelope import TRAINING_ENVELOPE, CameraEnvelope
 from ..grid import MicrolensGrid
-from ..optics import Camera
+from ..optics import Camera, designed_camera
 
 #: In-focus virtual depths of the three lens types in the layouts of real files (see module).
 LENS_LAYOUTS: tuple[tuple[float, float, float], ...] = (
@@ -55,33 +55,20 @@ def draw_camera(rng: np.random.Generator, envelope: CameraEnvelope = TRAINING_EN
     pixel_mm = float(rng.uniform(3.45e-3, 5.5e-3))
     focal_mm = float(math.exp(rng.uniform(math.log(12.0), math.log(50.0))))
     f_number = float(rng.uniform(*envelope.f_number))
-    ratio = mu * pixel_mm * f_number / focal_mm * float(rng.uniform(0.92, 1.08))  # B / D
+    spacing = float(rng.uniform(0.92, 1.08))
     far_mm = float(math.exp(rng.uniform(math.log(400.0), math.log(6000.0))))
     far_mm = max(far_mm, 12.0 * focal_mm)  # a far plane well beyond the focal length
-    b_img = focal_mm * far_mm / (far_mm - focal_mm)
-    d = b_img / (1.0 + 2.0 * ratio)  # the far plane at v = 2: b_img = D + 2 B
-    b = ratio * d
     layout = int(rng.integers(len(LENS_LAYOUTS)))
     lo, hi = envelope.lens_virtual_depth
     v_i = np.clip(np.asarray(LENS_LAYOUTS[layout]) * rng.uniform(0.9, 1.1, 3), lo, hi)
     order = rng.permutation(3)
-    ranges = None
-    if layout == 1:
-        ranges = tuple(_R29_RANGES[int(k)] for k in order)
+    ranges = tuple(_R29_RANGES[int(k)] for k in order) if layout == 1 else None
     side = int(round(lenses * mu))
-    return Camera(
-        name=name,
-        focal_length_mm=focal_mm,
-        f_number=f_number,
-        mla_distance_mm=d,
-        sensor_distance_mm=b,
-        pitch_mm=mu * pixel_mm * d / (d + b),
-        lens_focal_lengths_mm=tuple(float(b * v / (v - 1.0)) for v in v_i[order]),  # type: ignore[arg-type]
-        pixel_size_mm=pixel_mm,
-        width_px=side,
-        height_px=side,
-        lens_depth_ranges=ranges,
-    )
+    return designed_camera(
+        name, (side, side), pixel_mm, mu, focal_mm, f_number, far_mm * 1e-3,
+        tuple(float(v) for v in v_i[order]),  # type: ignore[arg-type]
+        spacing=spacing, lens_depth_ranges=ranges,
+    )  # fmt: skip
 
 
 def draw_grid(rng: np.random.Generator, camera: Camera,
