@@ -503,9 +503,9 @@ def test_old_sets_get_a_val_split_carved_from_train(tiny_dataset: Path, tmp_path
 def test_trainer_augments_with_the_exported_augmentation(
     tiny_dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """One photometric path: the trainer calls plenodepth.stacks.augment_stacks with
+    """One photometric path: the trainer calls plenodepth.stacks.dataset.augment_stacks with
     TrainConfig.augmentation, whose default is Augmentation() (what StackDataset uses)."""
-    import plenodepth.stacks as stacks
+    import plenodepth.stacks.dataset as stacks
     from plenodepth.sparse import train as train_module
     from plenodepth.stacks import StackDataset
     from plenodepth.stacks.dataset import Augmentation
