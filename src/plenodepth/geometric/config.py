@@ -142,7 +142,7 @@ def luminance(image: NDArray[Any]) -> NDArray[np.float32]:
 
 def px_scale(grid: MicrolensGrid) -> float:
     """Pixels per canonical pixel on this grid, ``mu / 23.5`` (exactly 1.0 for pitches the
-    flower stacks crop natively, :func:`plenodepth.stacks.stack_scale`)."""
+    flower stacks crop natively, :func:`plenodepth.stacks.crops.stack_scale`)."""
     from ..stacks.crops import stack_scale
 
     return stack_scale(grid.pitch_px)

@@ -93,7 +93,7 @@ class TrainConfig:
     # Space the loss is computed in: "metres" is the paper's; "model" uses the network's
     # normalised output space (log depth by default), which weighs near and far alike.
     loss_space: str = "model"
-    # Photometric augmentation (plenodepth.stacks.augment_stacks) with these settings.
+    # Photometric augmentation (plenodepth.stacks.dataset.augment_stacks) with these settings.
     augment: bool = True
     augmentation: Augmentation = Augmentation()
     # Exact lattice mirror (MicrolensGrid.stack_mirror) on half of each batch: doubles the
@@ -656,8 +656,8 @@ class Trainer:
     def augment(
         self, x: torch.Tensor, y: torch.Tensor, m: torch.Tensor, gen: torch.Generator
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Photometric jitter (:func:`plenodepth.stacks.augment_stacks`), then the lattice mirror
-        on a random half of the batch."""
+        """Photometric jitter (:func:`plenodepth.stacks.dataset.augment_stacks`), then the
+        lattice mirror on a random half of the batch."""
         if self.config.augment:
             x = augment_stacks(x, gen, self.config.augmentation)
         if self.mirror is not None:
