@@ -454,6 +454,7 @@ def demosaic_guided(
     classes = lens_classes(grid) if grid is not None else None
     # Mask pixels whose 3x3 window spans two lens classes: convolved per class below.
     mixed = np.flatnonzero(mask & ~_class_uniform(grid)) if grid is not None else None
+    usable = mask & (classes >= 0) if classes is not None else mask
     data = raw.astype(np.float32)
     out = np.zeros((h, w, 3), dtype=np.float32)
     border = cv2.BORDER_REFLECT_101  # keeps the CFA parity at the image edge
@@ -469,8 +470,9 @@ def demosaic_guided(
         if classes is not None and len(mixed):
             num.flat[mixed], den.flat[mixed] = _class_convolution((d, g), classes, mixed, kernel)
         eps = np.float32(1e-6) * peaks[c]
+        ok = den > eps
         # Rim pixels whose 3x3 window holds no sample of this channel fall back to 5x5.
-        thin = np.flatnonzero(mask & ~(den > eps))
+        thin = np.flatnonzero(mask > ok)  # mask & ~ok
         if len(thin):
             if classes is not None:
                 wide = _class_convolution((d, g), classes, thin, _K_WIDE)
@@ -478,12 +480,11 @@ def demosaic_guided(
                 wide = [cv2.filter2D(a, cv2.CV_32F, _K_WIDE, borderType=border).flat[thin]
                         for a in (d, g)]  # fmt: skip
             num.flat[thin], den.flat[thin] = wide
-        ok = mask & (den > eps)
-        if classes is not None:
-            ok &= classes >= 0
+            ok.flat[thin] = den.flat[thin] > eps
+        ok &= usable
         ratio = np.zeros((h, w), dtype=np.float32)
         np.divide(num, den, out=ratio, where=ok)
-        out[..., c] = ratio * (peaks[c] / np.float32(level))
+        np.multiply(ratio, peaks[c] / np.float32(level), out=out[..., c])
     if white is not None and not devignette:
         out *= relative_vignetting(white, pattern, peaks)[..., None]
     return _finish(out, level, keep_dtype, raw.dtype)
