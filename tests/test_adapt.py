@@ -223,3 +223,17 @@ def test_config_checks() -> None:
     assert cfg.n_planes == 16 and cfg.crop(Camera.preset("r12-a")) == (512, 512)
     with pytest.raises(PlenodepthError, match="larger than the camera's sensor"):
         AdaptConfig(size=(9000, 9000)).crop(Camera.preset("r12-a"))
+
+
+def test_comparison_table_and_note() -> None:
+    from plenodepth.adapt import format_comparison
+
+    def s(v: float, cov: float) -> dict[str, float]:
+        return {"v_rel_error": v, "mare": v, "delta1": 0.9, "coverage": cov, "kept": 10}
+
+    table = format_comparison({"base": {"refused": "outside its envelope"}, "adapted": s(.05, .5)})
+    assert "refused: outside its envelope" in table and "5.00 %" in table
+    assert "note:" not in table
+    assert "note: the base model" in format_comparison({"base": s(.04, .6), "adapted": s(.05, .5)})
+    # More lenses kept at a slightly higher error is a trade-off, not a worse model.
+    assert "note:" not in format_comparison({"base": s(.04, .5), "adapted": s(.045, .6)})

@@ -633,12 +633,15 @@ def format_comparison(held_back: dict[str, Any], adapted: dict[str, Any] | None 
     for n in names:
         if "refused" in held_back[n]:
             lines.append(f"{label.get(n, n)} refused: {held_back[n]['refused']}")
-    base, new = (held_back.get(k, {}).get("v_rel_error", math.nan) for k in ("base", "adapted"))
-    if base < new:  # False when either is NaN or refused
+    (base, cov_b), (new, cov_a) = ((held_back.get(k, {}).get("v_rel_error", math.nan),
+                                     held_back.get(k, {}).get("coverage", math.nan))
+                                    for k in ("base", "adapted"))  # fmt: skip
+    if base < new and cov_b >= cov_a:  # the base dominates (False when either is NaN/refused)
         lines.append(
             f"note: the base model reads these held-back captures better (virtual-depth error "
-            f"{100 * base:.2f} % against {100 * new:.2f} %): keep using it for this camera, or "
-            "adapt with more --captures"
+            f"{100 * base:.2f} % against {100 * new:.2f} %, at {100 * cov_b:.0f} % coverage "
+            f"against {100 * cov_a:.0f} %): keep using it for this camera, or adapt with more "
+            "--captures"
         )
     return "\n".join(lines)
 
