@@ -222,7 +222,8 @@ def test_shipped_weights_on_unseen_captures() -> None:
     from plenodepth.simulate import Scene, render_capture
     from plenodepth.sparse.inference import predict, resolve_model
 
-    _, card = resolve_model(None)
+    # The shipped default for an r5-like capture is the camera's own network.
+    _, card = resolve_model(None, camera=CAMERA)
     assert card["name"] == "mdn-r5-like" and card["camera"]["name"] == "r5-like"
     cam = CAMERA.with_sensor(384, 384)
     z, g = [], []
@@ -546,7 +547,7 @@ def test_train_cli_defaults_are_the_shipped_recipe(
     from plenodepth import cli
     from plenodepth.commands import train as command
     from plenodepth.sparse.card import ModelCard
-    from plenodepth.sparse.inference import default_model_path
+    from plenodepth.sparse.inference import shipped_model_path
 
     parser = argparse.ArgumentParser()
     command.add_arguments(parser)
@@ -563,7 +564,8 @@ def test_train_cli_defaults_are_the_shipped_recipe(
     run = tmp_path / "run"
     assert cli.main(["train", str(tiny_dataset), "--out", str(run)]) == 0
     card = ModelCard.read(run)
-    shipped = ModelCard.read(default_model_path())
+    # The from-scratch recipe is mdn-r5-like's (mdn-any fine-tuned it: see its card).
+    shipped = ModelCard.read(shipped_model_path("mdn-r5-like"))
     got, want = card.training_config, shipped.training_config
     data_dependent = ("target_mean", "target_std")
     for key, value in want.items():
@@ -581,9 +583,9 @@ def test_model_card_reads_the_shipped_card_and_writes_it_back() -> None:
     import json
 
     from plenodepth.sparse.card import ModelCard
-    from plenodepth.sparse.inference import default_model_path, resolve_model
+    from plenodepth.sparse.inference import resolve_model, shipped_model_path
 
-    path = default_model_path()
+    path = shipped_model_path("mdn-r5-like")
     raw = json.loads(path.with_suffix(".json").read_text())
     card = ModelCard.read(path)
     assert card.to_dict() == raw  # nothing lost, nothing added
@@ -593,7 +595,7 @@ def test_model_card_reads_the_shipped_card_and_writes_it_back() -> None:
     assert card.selected_on == "test" and card.val_metrics is None
     assert card.uncertainty_table == raw["test_metrics"]["uncertainty_filter"]
     assert card["training"]["config"] == card.training_config == raw["training"]["config"]
-    assert dict(card) == raw and resolve_model(None)[1] == card
+    assert dict(card) == raw and resolve_model("mdn-r5-like")[1] == card
     partial = ModelCard.coerce({"rings": 1, "texture_threshold": 0.0})
     assert partial.model is None and partial.texture_threshold == 0.0 and partial.name == ""
     with pytest.raises(ModelError, match="model card"):
@@ -612,3 +614,42 @@ def test_a_set_with_an_empty_val_split_exports_its_last_epoch(
     assert card.selected_on == "last" and card.training["exported_epoch"] == 2
     assert card.val_metrics is None and card.max_uncertainty is None  # inference's default
     assert card.test_metrics is not None and card.test_metrics["n"] > 0
+
+
+def test_shipped_any_camera_network_on_a_camera_it_never_saw() -> None:
+    """mdn-any on a camera inside its envelope that no training run drew (27.7 px columns
+    lattice rotated 1.2 degrees, 35 mm f/3.2, its own lens-type layout), three unseen scenes.
+
+    Stated bound (measured in the comments): it is the default for that camera, runs without
+    refusal, and over the kept lenses the relative error in virtual depth stays within 1.5x of
+    the same network's on r5-like (docs/results, benchmarks/eval_cameras.py)."""
+    import math
+
+    from plenodepth.calibration import Calibration
+    from plenodepth.grid import MicrolensGrid
+    from plenodepth.optics import designed_camera
+    from plenodepth.simulate import Scene, render_capture
+    from plenodepth.sparse.inference import predict, resolve_model
+
+    cam = designed_camera("unseen-test", (362, 362), 0.0048, 27.7, 35.0, 3.2, 1.2,
+                          (2.9, 1.9, 4.6), spacing=1.03)  # fmt: skip
+    cx, cy = cam.principal_point_px
+    grid = MicrolensGrid.for_camera(cam, reference_px=(cx + 8.6, cy - 4.7), orientation="columns",
+                                    rotation_rad=math.radians(1.2), type_map=(2, 0, 1))  # fmt: skip
+    calib = Calibration(grid=grid, camera=cam)
+    _, card = resolve_model(None, camera=cam, grid=grid)
+    assert card.name == "mdn-any" and card.target == "apparent"
+    rel, n = [], 0
+    for seed in (515151, 626262, 737373):
+        cap = render_capture(Scene.random(seed, cam), cam, calib, samples=8, seed=seed)
+        sparse = predict(cap)
+        g = sparse.gt_at(cap.depth_gt)
+        k = sparse.kept & np.isfinite(g)
+        v, v_gt = cam.virtual_depth(sparse.z_m[k]), cam.virtual_depth(g[k])
+        rel.append(np.abs(v - v_gt) / v_gt)
+        n += int(k.sum())
+    error = float(np.mean(np.concatenate(rel)))
+    assert n > 60, n  # measured: 106 kept lenses, 5.03 % error in virtual depth
+    # 1.5x mdn-any's kept-lens error in virtual depth on r5-like held-out captures (4.44 %,
+    # benchmarks/eval_cameras.py, docs/results): the issue's bound for unseen cameras.
+    assert error < 1.5 * 0.0444, error

@@ -202,17 +202,28 @@ class Pipeline:
         #: Seconds spent loading networks and the prior (not a per-shot cost).
         self.load_seconds: dict[str, float] = {}
 
-    def model(self, key: str = "main") -> tuple[Any, dict[str, Any]]:
-        """The network and model card of ``key`` (loaded on first use)."""
-        if key not in self._nets:
-            if key not in self.models:
-                raise PlenodepthError(f"no weights given for model {key!r}")
+    def model(
+        self, key: str = "main", capture: Capture | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        """The network and model card of ``key`` (loaded on first use). A key without weights
+        (the default) takes the shipped network for ``capture``'s camera
+        (:func:`plenodepth.sparse.inference.default_model_path`)."""
+        if key not in self.models:
+            raise PlenodepthError(f"no weights given for model {key!r}")
+        spec = self.models[key]
+        if spec is None:
+            from .sparse.inference import default_model_path
+
+            camera, grid = (None, None) if capture is None else (capture.camera, capture.grid)
+            spec = str(default_model_path(camera, grid))
+        cache = f"{key}:{spec}"
+        if cache not in self._nets:
             from .sparse.inference import resolve_model
 
             t = time.perf_counter()
-            self._nets[key] = resolve_model(self.models[key], device=self.device)
+            self._nets[cache] = resolve_model(spec, device=self.device)
             self.load_seconds[f"model:{key}"] = round(time.perf_counter() - t, 4)
-        return self._nets[key]
+        return self._nets[cache]
 
     def prior_model(self) -> Any:
         """The dense prior (:func:`plenodepth.dense.priors.make_prior`), loaded on first use."""
@@ -245,7 +256,7 @@ class Pipeline:
         shot = self.shot(capture)
         with _noting(notes):
             if source == "network":
-                self.model("main")
+                self.model("main", capture)
             sparse = shot.sparse(source)
             _require_sparse_points(sparse)  # before the prior, which needs them too
             self.prior_model()
@@ -366,7 +377,7 @@ class Shot:
         from .sparse.inference import check_compatible, sparse_from_batch
 
         def run() -> SparseDepth:
-            net, card = self.pipeline.model(key)
+            net, card = self.pipeline.model(key, self.capture)
             check_compatible(card, self.capture.camera, net.config.rings, self.name,
                              self.capture.grid)  # fmt: skip
             batch = self.stacks(net.config.rings)

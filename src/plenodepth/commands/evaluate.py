@@ -34,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("captures", help="a capture folder, or a folder of capture folders")
     parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--model", help="network weights (.safetensors); default: shipped")
+    parser.add_argument("--model", help="network weights (.safetensors) or a shipped network "
+                        "(mdn-any, mdn-r5-like); default: the shipped one for the capture's camera")
     parser.add_argument(
         "--gt",
         default="exact",

@@ -40,7 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--sparse", default="network", choices=("network", "geometric"),
                         help="sparse depth method (geometric needs no weights)")  # fmt: skip
-    parser.add_argument("--model", help="network weights (.safetensors); default: shipped")
+    parser.add_argument("--model", help="network weights (.safetensors) or a shipped network "
+                        "(mdn-any, mdn-r5-like); default: the shipped one for the capture's camera")
     parser.add_argument("--texture-threshold", type=T.threshold, default=None,
                         help="texture filter threshold (default: from the model card)")  # fmt: skip
     parser.add_argument("--max-uncertainty", type=T.threshold_or_inf, default=None,

@@ -177,11 +177,13 @@ PRESETS: dict[str, BenchmarkPreset] = {
 
 def shipped_training_seeds() -> list[tuple[int, int]]:
     """``(dataset seed, scene count)`` of every ``plenodepth simulate`` command in the shipped
-    model card's ``training.data_commands``."""
+    model cards' ``training.data_commands`` (every shipped network, and the data of the networks
+    they were fine-tuned from, which their cards repeat)."""
     from ..sparse.card import ModelCard
-    from ..sparse.inference import default_model_path
+    from ..sparse.inference import shipped_model_names, shipped_model_path
 
-    commands = ModelCard.read(default_model_path()).training.get("data_commands", [])
+    cards = [ModelCard.read(shipped_model_path(name)) for name in shipped_model_names()]
+    commands = [c for card in cards for c in card.training.get("data_commands", [])]
     found = [m for c in commands for m in _SIMULATE_ARGS.findall(c)]
     return [(int(seed), int(n)) for n, seed in found]
 

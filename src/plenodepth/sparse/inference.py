@@ -26,16 +26,34 @@ from .target import target_to_metres
 if TYPE_CHECKING:
     from ..stacks import StackBatch
 
-#: Name of the shipped default model inside ``plenodepth/weights``.
-DEFAULT_MODEL = "mdn-r5-like"
+#: The shipped camera-independent network (``plenodepth/weights``): the default for every camera
+#: inside its envelope.
+DEFAULT_MODEL = "mdn-any"
+#: Shipped networks made for one camera, preferred on that camera (and only there): each was
+#: measured more accurate on its own camera than the camera-independent one (docs/results).
+CAMERA_MODELS: tuple[str, ...] = ("mdn-r5-like",)
 
 #: Optics that must agree between the training camera and the capture (relative tolerance).
 _OPTICS_KEYS = ("focal_length_mm", "mla_distance_mm", "sensor_distance_mm", "pitch_mm")
 _OPTICS_RTOL = 0.01
 
 
-def default_model_path() -> Path:
-    """The shipped default weights."""
+def default_model_path(camera: Camera | None = None, grid: MicrolensGrid | None = None) -> Path:
+    """The shipped default weights for a capture of ``camera`` (and ``grid``): a camera's own
+    network (:data:`CAMERA_MODELS`) where one fits it, else the camera-independent
+    :data:`DEFAULT_MODEL`; without a camera, :data:`DEFAULT_MODEL`."""
+    if camera is not None:
+        for name in CAMERA_MODELS:
+            path = shipped_model_path(name)
+            if not path.is_file():
+                continue
+            card = ModelCard.read(path)
+            try:
+                check_compatible(card, camera, card.rings if card.rings is not None else 1,
+                                 name, grid)  # fmt: skip
+            except ModelError:
+                continue
+            return path
     return shipped_model_path(DEFAULT_MODEL)
 
 
@@ -58,13 +76,17 @@ ModelSpec = (
 
 
 def resolve_model(
-    model: ModelSpec, device: str | torch.device = "cpu"
+    model: ModelSpec,
+    device: str | torch.device = "cpu",
+    camera: Camera | None = None,
+    grid: MicrolensGrid | None = None,
 ) -> tuple[MicrolensDepthNet, ModelCard]:
-    """A loaded ``(model, card)`` from a path, an already loaded pair, or the shipped default."""
+    """A loaded ``(model, card)`` from a path, a shipped name, an already loaded pair, or (None)
+    the shipped default for ``camera`` (:func:`default_model_path`)."""
     if isinstance(model, tuple):
         net, card = model
         return net, ModelCard.coerce(card)
-    path = default_model_path() if model is None else Path(model)
+    path = default_model_path(camera, grid) if model is None else Path(model)
     if model is not None and not path.exists() and str(model) in shipped_model_names():
         path = shipped_model_path(str(model))  # a shipped network by name
     if model is None and not path.is_file():
@@ -252,7 +274,7 @@ def predict(
     """
     from ..stacks import capture_stacks
 
-    net, card = resolve_model(model, device=device)
+    net, card = resolve_model(model, device=device, camera=capture.camera, grid=capture.grid)
     where = str(capture.path) if capture.path is not None else "capture"
     check_compatible(card, capture.camera, net.config.rings, where, capture.grid)
     batch = capture_stacks(capture, rings=net.config.rings, size=net.config.size)
