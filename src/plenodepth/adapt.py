@@ -221,13 +221,7 @@ def resolve_camera(camera: str | os.PathLike[str] | Calibration) -> tuple[Calibr
         if path.is_dir():
             path = path / "calibration.json"
         calib, where = load_calibration(path), str(path)
-    if calib.camera is None:
-        raise PlenodepthError(
-            f"{where}: holds only the microlens grid, no camera block (metric optics), which "
-            "adapt needs to render training captures of the camera; add the optics with "
-            "`plenodepth calibrate --raytrix cal.xml --image-size W H --focal-length-mm F "
-            "--f-number N --focus-distance-m Z --out calibration.json`"
-        )
+    calib.require_camera("adapt (it renders training captures of the camera)", where)
     return calib, where
 
 

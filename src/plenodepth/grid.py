@@ -100,8 +100,16 @@ def hex_round(frac_axial: ArrayLike) -> NDArray[np.int64]:
     the lattice point whose Voronoi cell (a hexagon) contains the input.
     """
     f = np.asarray(frac_axial, dtype=np.float64)
-    # Cube coordinates (q, r, s) with q + r + s = 0: q = a0, s = a1, r = -a0 - a1.
-    q, s = f[..., 0], f[..., 1]
+    rq, rs = hex_round_axes(f[..., 0], f[..., 1])
+    return np.stack([rq, rs], axis=-1).astype(np.int64)
+
+
+def hex_round_axes(
+    q: NDArray[np.float64], s: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`hex_round` on separate axial arrays ``a0 = q``, ``a1 = s``; the rounded
+    coordinates as floats (whole numbers), for callers that index with them directly."""
+    # Cube coordinates (q, r, s) with q + r + s = 0: round each, fix the one that moved most.
     r = -q - s
     rq, rr, rs = np.round(q), np.round(r), np.round(s)
     dq, dr, ds = np.abs(rq - q), np.abs(rr - r), np.abs(rs - s)
@@ -109,7 +117,7 @@ def hex_round(frac_axial: ArrayLike) -> NDArray[np.int64]:
     fix_s = ~fix_q & (ds > dr)
     rq = np.where(fix_q, -rr - rs, rq)
     rs = np.where(fix_s, -rq - rr, rs)
-    return np.stack([rq, rs], axis=-1).astype(np.int64)
+    return rq, rs
 
 
 def _plain(value: Any) -> Any:

@@ -79,13 +79,17 @@ class Calibration:
             source=f"{self.source}; {note}" if self.source else note,
         )
 
-    def require_camera(self, what: str) -> Camera:
-        """The optics, or a clear error saying that ``what`` needs them."""
+    def require_camera(self, what: str, where: str | None = None) -> Camera:
+        """The optics, or a clear one-line error (naming the file ``where``, if given) saying
+        that ``what`` needs them and how to add them."""
         if self.camera is None:
+            head = f"{where}: " if where else ""
             raise CalibrationError(
-                f"{what} needs the camera's metric optics (F, D, B), but this calibration "
-                "holds only the microlens grid; add a 'camera' block to calibration.json "
-                "(see `plenodepth calibrate --help`)"
+                f"{head}{what} needs the camera's metric optics (F, D, B), but this calibration "
+                "holds only the microlens grid, no camera block; add the optics with "
+                "`plenodepth calibrate --raytrix cal.xml --image-size W H --focal-length-mm F "
+                "--f-number N --focus-distance-m Z --out calibration.json` (see `plenodepth "
+                "calibrate --help`)"
             )
         return self.camera
 

@@ -279,13 +279,7 @@ def resolve_calibration(
                 "nor a calibration.json"
             )
         calib, where = load_calibration(path), str(path)
-    if calib.camera is None:
-        raise PlenodepthError(
-            f"{where}: holds only the microlens grid, no camera block (metric optics), which "
-            "the simulator needs; add the optics with `plenodepth calibrate --raytrix cal.xml "
-            "--focal-length-mm ... --f-number ... --focus-distance-m ...`"
-        )
-    cam, grid = calib.camera, calib.grid
+    cam, grid = calib.require_camera("the simulator", where), calib.grid
     if cam.sensor_px != grid.image_size:
         raise PlenodepthError(
             f"{where}: the camera block's sensor ({cam.width_px} x {cam.height_px}) and the "

@@ -55,7 +55,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from ..grid import MicrolensGrid
+from ..grid import MicrolensGrid, hex_round_axes
 
 DemosaicMethod = Literal["auto", "opencv", "guided"]
 
@@ -248,14 +248,7 @@ def _undistorted_labels(grid: MicrolensGrid, labels: NDArray[np.int32]) -> None:
         y1 = min(h, y0 + step)
         q = col0[None, :] + row0[y0:y1, None]  # a0
         s = col1[None, :] + row1[y0:y1, None]  # a1
-        # hex_round: cube coordinates (q, r, s), round each, fix the one that moved most.
-        r = -q - s
-        rq, rr, rs = np.round(q), np.round(r), np.round(s)
-        dq, dr, ds = np.abs(rq - q), np.abs(rr - r), np.abs(rs - s)
-        fix_q = (dq > dr) & (dq > ds)
-        fix_s = ~fix_q & (ds > dr)
-        rq = np.where(fix_q, -rr - rs, rq)
-        rs = np.where(fix_s, -rq - rr, rs)
+        rq, rs = hex_round_axes(q, s)
         row = np.clip(rs - (lo[1] - 1), 0, padded.shape[0] - 1).astype(np.intp)
         col = np.clip(rq - (lo[0] - 1), 0, padded.shape[1] - 1).astype(np.intp)
         labels[y0:y1] = padded[row, col]
