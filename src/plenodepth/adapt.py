@@ -221,7 +221,7 @@ def resolve_camera(camera: str | os.PathLike[str] | Calibration) -> tuple[Calibr
         if path.is_dir():
             path = path / "calibration.json"
         calib, where = load_calibration(path), str(path)
-    calib.require_camera("adapt (it renders training captures of the camera)", where)
+    calib.require_camera("adapt", where)
     return calib, where
 
 

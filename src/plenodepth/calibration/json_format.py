@@ -85,11 +85,9 @@ class Calibration:
         if self.camera is None:
             head = f"{where}: " if where else ""
             raise CalibrationError(
-                f"{head}{what} needs the camera's metric optics (F, D, B), but this calibration "
-                "holds only the microlens grid, no camera block; add the optics with "
-                "`plenodepth calibrate --raytrix cal.xml --image-size W H --focal-length-mm F "
-                "--f-number N --focus-distance-m Z --out calibration.json` (see `plenodepth "
-                "calibrate --help`)"
+                f"{head}{what} needs the camera's metric optics (F, D, B): no camera block; add "
+                "it with `plenodepth calibrate --raytrix cal.xml --image-size W H "
+                "--focal-length-mm F --f-number N --focus-distance-m Z --out calibration.json`"
             )
         return self.camera
 
