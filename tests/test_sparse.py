@@ -449,11 +449,13 @@ def test_best_epoch_is_chosen_on_val_and_test_is_scored_once(
     assert seen == ["val"] * 4 + ["test"]
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert not any("test" in key for key in rows[0])
-    val_mare = [float(r["val_mare"]) for r in rows]
+    # With an uncertainty channel the epoch is chosen on the most certain half of val's lenses.
+    val_mare = [float(r["val_certain_half_mare"]) for r in rows]
     best = int(np.argmin(val_mare)) + 1
     assert card.selected_on == "val" and card.val_metrics["epoch"] == best
     assert card.training["exported_epoch"] == best
-    assert card.val_metrics["mare"] == pytest.approx(min(val_mare))
+    assert card.val_metrics["certain_half_mare"] == pytest.approx(min(val_mare))
+    assert card.val_metrics["mare"] == pytest.approx(float(rows[best - 1]["val_mare"]))
     from plenodepth.sparse.train import calibrated_max_uncertainty, evaluate_arrays
 
     table = card.val_metrics["uncertainty_filter"]
@@ -653,3 +655,18 @@ def test_shipped_any_camera_network_on_a_camera_it_never_saw() -> None:
     # 1.5x mdn-any's kept-lens error in virtual depth on r5-like held-out captures (4.44 %,
     # benchmarks/eval_cameras.py, docs/results): the bound for unseen cameras.
     assert error < 1.5 * 0.0444, error
+
+
+def test_epoch_selection_reads_the_most_certain_half() -> None:
+    from plenodepth.sparse.train import better_on_val, certain_fraction_mare
+
+    gt = np.array([1.0, 1.0, 1.0, 1.0, np.nan])
+    z = np.array([1.1, 1.5, 1.02, 2.0, 1.0])  # errors 10, 50, 2, 100 %; the last has no truth
+    unc = np.array([0.2, 0.05, 0.01, 0.9, 0.0])
+    # The two most certain valid lenses are 2 (2 %) and 1 (50 %): the lens without truth and
+    # the confidently wrong one do not decide what "most certain" is.
+    assert certain_fraction_mare(z, unc, gt, 0.5) == pytest.approx(0.26)
+    assert better_on_val({"mare": 0.5, "certain_half_mare": 0.1},
+                         {"mare": 0.2, "certain_half_mare": 0.2})  # fmt: skip
+    # Against a best recorded without the key (older runs): all-lens MARE, like for like.
+    assert not better_on_val({"mare": 0.5, "certain_half_mare": 0.1}, {"mare": 0.2})

@@ -25,7 +25,9 @@ model:
   {RECIPE}
 (the paper's is --epochs 125 --lr-schedule constant --loss masked-mse --input-norm none).
 After every epoch the network is scored on the val split and a checkpoint is written (continue
-with --resume); the best val epoch is exported as RUN_DIR/model.safetensors with its model card
+with --resume); the best val epoch (lowest MARE of the most certain half of the val lenses,
+or of all of them for a network without uncertainty) is exported as RUN_DIR/model.safetensors
+with its model card
 RUN_DIR/model.json, whose default uncertainty filter is calibrated on val. The test split is
 scored once, at the end, with the exported model. Sets built before the val split existed get
 one carved out of train by capture (never out of test); the run says so.

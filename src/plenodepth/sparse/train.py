@@ -15,7 +15,10 @@
     .test()             the exported (best) model on test, scored once, into the model card
 
 Splits: the best epoch and the calibrated uncertainty threshold come from ``val``; ``test`` is
-only scored at the end. Sets built before the val split existed get one carved out of train by
+only scored at the end. The best epoch has the lowest val MARE over the most certain half of the
+lenses for a network with an uncertainty channel (the lenses a user keeps; a fixed share, so an
+epoch cannot win by keeping fewer), else over all lenses (:func:`better_on_val`).
+Sets built before the val split existed get one carved out of train by
 capture (:func:`plenodepth.stacks.dataset.carve_val`, noted in the card), never out of test. A
 set with an empty val split (``stacks build --val-fraction 0``) exports its last epoch.
 
@@ -275,7 +278,36 @@ def evaluate_arrays(
     out: dict[str, Any] = {key: m[key] for key in ("n", *METRIC_KEYS)}
     if unc is not None:
         out["uncertainty_filter"] = uncertainty_table(pred, unc, gt)
+        out["certain_half_mare"] = certain_fraction_mare(pred, unc, gt, SELECTION_COVERAGE)
     return out
+
+
+#: Share of the lenses (the most certain) whose MARE selects the exported epoch of a network
+#: with an uncertainty channel: what a user keeps is its certain lenses, and a fixed share
+#: keeps an epoch from winning by keeping fewer.
+SELECTION_COVERAGE = 0.5
+
+
+def certain_fraction_mare(
+    z: np.ndarray, uncertainty: np.ndarray, gt: np.ndarray, fraction: float
+) -> float:
+    """MARE of the ``fraction`` of valid lenses with the lowest predicted uncertainty."""
+    valid = np.flatnonzero(np.isfinite(gt) & (gt > 0) & np.isfinite(z))
+    if len(valid) == 0:
+        return math.nan
+    n = max(1, int(round(fraction * len(valid))))
+    keep = valid[np.argsort(uncertainty[valid], kind="stable")[:n]]
+    return float(np.mean(np.abs(z[keep] - gt[keep]) / gt[keep]))
+
+
+def better_on_val(val: dict[str, Any], best: dict[str, Any]) -> bool:
+    """Whether ``val`` beats ``best``: on the MARE of the most certain half of the lenses
+    (:data:`SELECTION_COVERAGE`) when both have it (networks with an uncertainty channel),
+    else on the MARE of all lenses (also against a best recorded before the former existed)."""
+    key = "certain_half_mare"
+    if val.get(key) is None or best.get(key) is None:
+        key = "mare"
+    return bool(val[key] < best[key])
 
 
 def evaluate_split(
@@ -697,6 +729,7 @@ class Trainer:
         row = {
             "epoch": epoch + 1, "train_loss": stats["loss"], "val_mare": v["mare"],
             "val_rmse_cm": v["rmse_cm"], "val_delta1": v["delta1"],
+            "val_certain_half_mare": v.get("certain_half_mare", math.nan),
             "stacks_per_s": stats["stacks_per_s"], "epoch_s": stats["seconds"],
         }  # fmt: skip
         self.state.history.append(row)
@@ -712,7 +745,8 @@ class Trainer:
     def save_best(self, epoch: int, val: dict[str, Any] | None) -> None:
         """Export the model with its card when ``epoch`` is the best on val so far (every
         epoch when there is no val split: the last one is exported)."""
-        if val is not None and not val["mare"] < self.state.best["mare"]:
+        best = self.state.best
+        if val is not None and best.get("epoch", -1) >= 1 and not better_on_val(val, best):
             return
         self.state.best = {"mare": math.nan, **(val or {}), "epoch": epoch + 1}
         save_model(self.net, self.out / "model.safetensors", self.write_model_card())
