@@ -567,6 +567,18 @@ for _name, _fn, _needle in [
     ("card-model-null", lambda m: edit_json(m.with_suffix(".json"), _set("model", None)),
      '"model"'),
     ("card-deep", lambda m: m.with_suffix(".json").write_text(deep_json()), "nested too deeply"),
+    ("card-target-bogus", lambda m: edit_json(m.with_suffix(".json"),
+                                              _set("model.target", "sideways")), '"model"'),
+    ("card-envelope-text", lambda m: edit_json(m.with_suffix(".json"), _set("envelope", "wide")),
+     "envelope"),
+    ("card-envelope-inverted", lambda m: edit_json(m.with_suffix(".json"),
+                                                   _set("envelope", {"pitch_px": [40, 20]})),
+     "0 < lo <= hi"),
+    ("card-envelope-field", lambda m: edit_json(m.with_suffix(".json"),
+                                                _set("envelope", {"pitch": [18, 42]})),
+     "unknown field"),
+    ("card-envelope-rtol", lambda m: edit_json(m.with_suffix(".json"),
+                                               _set("envelope", {"rtol": -1})), "rtol"),
 ]:  # fmt: skip
     case(f"model-{_name}")(_model(_fn, _needle))
 

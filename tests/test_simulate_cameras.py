@@ -237,3 +237,10 @@ def test_random_cameras_span_the_envelope() -> None:
     assert off.min() < 0.1 and off.max() <= TRAINING_ENVELOPE.max_rotation_deg
     for c in cams:
         assert TRAINING_ENVELOPE.violations(c.camera, c.grid) == []
+
+
+def test_random_cameras_refuse_a_stereo_rig_in_one_line(tmp_path: Path, capsys) -> None:
+    code = main(["simulate", str(tmp_path / "s"), "--camera", "random", "--stereo"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "\n" not in err and "--stereo with --camera random" in err
+    assert not (tmp_path / "s").exists()

@@ -85,6 +85,8 @@ class CameraEnvelope:
         object.__setattr__(self, "lattice_angles_deg", angles)
         if not 0 <= float(self.max_rotation_deg) < 30:
             raise PlenodepthError("camera envelope: max_rotation_deg must be in [0, 30)")
+        if not 0 <= float(self.rtol) <= 0.5:
+            raise PlenodepthError(f"camera envelope: rtol must be in [0, 0.5], got {self.rtol}")
 
     # ------------------------------------------------------------------ checking
     def violations(self, camera: Camera, grid: MicrolensGrid | None = None) -> list[str]:

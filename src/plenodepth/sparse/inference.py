@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import warnings
 from collections.abc import Mapping
@@ -21,7 +22,7 @@ from ..stacks.dataset import unit_float
 from .card import ModelCard
 from .checkpoint import load_model
 from .model import MicrolensDepthNet
-from .target import target_to_metres
+from .target import require_optics, target_to_metres
 
 if TYPE_CHECKING:
     from ..stacks import StackBatch
@@ -47,7 +48,7 @@ def default_model_path(camera: Camera | None = None, grid: MicrolensGrid | None 
             path = shipped_model_path(name)
             if not path.is_file():
                 continue
-            card = ModelCard.read(path)
+            card = _shipped_card(path)
             try:
                 check_compatible(card, camera, card.rings if card.rings is not None else 1,
                                  name, grid)  # fmt: skip
@@ -55,6 +56,13 @@ def default_model_path(camera: Camera | None = None, grid: MicrolensGrid | None 
                 continue
             return path
     return shipped_model_path(DEFAULT_MODEL)
+
+
+@functools.lru_cache(maxsize=8)
+def _shipped_card(path: Path) -> ModelCard:
+    """A shipped network's card, read once per process (the package's files do not change
+    under a running pipeline, which asks for every shot)."""
+    return ModelCard.read(path)
 
 
 def shipped_model_path(name: str) -> Path:
@@ -139,13 +147,7 @@ def _check_envelope(
     card: ModelCard, camera: Camera | None, grid: MicrolensGrid | None, where: str
 ) -> None:
     """A camera-independent network runs on any camera inside its card's envelope."""
-    if camera is None:
-        raise ModelError(
-            f"{where}: model {card.name or '(unnamed)'} predicts apparent virtual depth, which "
-            "needs the camera's optics to become metres; give the capture a calibration.json "
-            "with a camera block (`plenodepth calibrate --raytrix cal.xml --focal-length-mm ... "
-            "--f-number ... --focus-distance-m ...`)"
-        )
+    camera = require_optics(camera, where, card.name)
     envelope = card.camera_envelope
     if envelope is None:
         return

@@ -11,10 +11,10 @@ Metres then come from the capture's own optics, ``z = F b / (b - F)`` with
 ``b = D (D + B) / (D + B - q B)`` (:meth:`plenodepth.optics.Camera.object_distance_from_apparent`),
 as vendor software turns virtual depth into metres.
 
-Why ``q`` and not the virtual depth ``v``: ``v`` and ``q`` differ by the factor
-``(D + B) / (D + v B)``, which depends on ``B / D`` (1-35 % over v 2-8 across the cameras of
-:data:`plenodepth.envelope.TRAINING_ENVELOPE`); a network trained on ``v`` would have to learn
-each camera's ``B / D`` from the image, which it cannot see.
+Why ``q`` and not the virtual depth ``v``: ``v / q = (D + v B) / (D + B)`` depends on ``B / D``;
+over 2,000 cameras drawn from :data:`plenodepth.envelope.TRAINING_ENVELOPE` it is 1.003-1.058 at
+``v = 2`` and 1.023-1.41 (median 1.107) at ``v = 8``, so a network trained on ``v`` would have to
+learn each camera's ``B / D`` from the image, which it cannot see.
 
 Training sets stay metric (``target.npy`` in metres); the trainer converts each stack's target
 with its own capture's optics (:func:`capture_optics`, :func:`metres_to_target`).
@@ -62,6 +62,20 @@ def metres_to_target(z_m: Any, optics: Any, target: str) -> Any:
     return np.where(bad, np.nan, q)
 
 
+def require_optics(camera: Camera | None, where: str, model: str = "") -> Camera:
+    """``camera``, or the one-line error for a camera-independent network without optics."""
+    if camera is None:
+        from ..errors import ModelError
+
+        raise ModelError(
+            f"{where}: model {model or '(unnamed)'} predicts apparent virtual depth, which needs "
+            "the camera's optics to become metres; give the capture a calibration.json with a "
+            "camera block (`plenodepth calibrate --raytrix cal.xml --image-size W H "
+            "--focal-length-mm F --f-number N --focus-distance-m Z --out calibration.json`)"
+        )
+    return camera
+
+
 def target_to_metres(
     value: np.ndarray, uncertainty: np.ndarray | None, camera: Camera | None, target: str,
     where: str = "capture",
@@ -73,15 +87,7 @@ def target_to_metres(
     """
     if target == "metric":
         return value, uncertainty
-    if camera is None:
-        from ..errors import ModelError
-
-        raise ModelError(
-            f"{where}: the network predicts apparent virtual depth, which needs the camera's "
-            "optics to become metres; give the capture a calibration.json with a camera block "
-            "(`plenodepth calibrate --raytrix cal.xml --focal-length-mm ... --f-number ... "
-            "--focus-distance-m ...`)"
-        )
+    camera = require_optics(camera, where)
     q = np.asarray(value, dtype=np.float64)
     z = camera.object_distance_from_apparent(q).astype(np.float32)
     if uncertainty is None:

@@ -583,6 +583,7 @@ class Trainer:
         or a card without a camera: on the train split's ground truth in both quantities.)"""
         c = net.config
         init_camera = card.camera
+        truth = self.split_targets(self.data.train, target)
         if c.target == "metric" and target == "apparent" and isinstance(init_camera, dict):
             from ..optics import Camera
 
@@ -594,18 +595,14 @@ class Trainer:
             z = np.asarray(z, dtype=np.float64)
             pairs = (z, Camera.from_dict(init_camera).apparent_virtual_depth(z))
         else:
-            pairs = (self.split_targets(self.data.train, c.target),
-                     self.split_targets(self.data.train, target))  # fmt: skip
+            pairs = (self.split_targets(self.data.train, c.target), truth)
         old, new = (to_target_space(torch.as_tensor(np.asarray(a, dtype=np.float64)),
                                     c.depth_space).numpy() for a in pairs)  # fmt: skip
         ok = np.isfinite(old) & np.isfinite(new)
         if ok.sum() < 2:
             raise PlenodepthError(f"{self.dataset}: fewer than 2 valid ground-truth depths")
         # Normalisation of the new target from the data's own values (per-capture optics).
-        truth = to_target_space(torch.as_tensor(self.split_targets(self.data.train, target)),
-                                c.depth_space).numpy()  # fmt: skip
-        truth = truth[np.isfinite(truth)]
-        mean, std = float(truth.mean()), float(max(truth.std(), 1e-6))
+        mean, std = target_stats(truth, c.depth_space)
         t_old = (old[ok] - c.target_mean) / c.target_std
         t_new = (new[ok] - mean) / std
         slope, offset = np.polyfit(t_old, t_new, 1)
