@@ -24,8 +24,13 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 #: Runs in a fresh interpreter, so that imports are timed like a user's first shot.
+#: torch and OpenCV are imported first and timed apart: the baseline imports torch with the
+#: pipeline module, this tree only inside the shot, so charging the import to whichever imports
+#: it would compare import orders, not shots. ``process_s`` adds it back for both.
 CHILD = r"""
 import json, sys, time
+tt = time.perf_counter()
+import cv2, numpy, torch
 t0 = time.perf_counter()
 from plenodepth.capture import load_capture
 from plenodepth.pipeline import PipelineConfig, run_pipeline
@@ -36,7 +41,8 @@ res = run_pipeline(cap, PipelineConfig(prior=sys.argv[2], device="cpu", **json.l
 t2 = time.perf_counter()
 sp = res.sparse
 g = sp.gt_at(cap.depth_gt)
-out = {"timings": res.timings, "import_and_load_s": t1 - t0, "shot_s": t2 - t1,
+out = {"timings": res.timings, "import_torch_s": t0 - tt, "import_and_load_s": t1 - t0,
+       "shot_s": t2 - t1, "process_s": t2 - tt,
        "dense_mare": depth_metrics(res.depth, cap.depth_gt)["mare"],
        "sparse_mare": depth_metrics(sp.z_m, g, mask=sp.kept)["mare"]}
 print("RESULT " + json.dumps(out))
@@ -89,6 +95,7 @@ def _fastest(runs: list[dict[str, object]]) -> dict[str, object]:
     return {
         "stages_s": stages,
         "shot_s": min(float(r["shot_s"]) for r in runs),  # type: ignore[arg-type]
+        "process_s": min(float(r["process_s"]) for r in runs),  # type: ignore[arg-type]
         "dense_mare": runs[0]["dense_mare"],
         "sparse_mare": runs[0]["sparse_mare"],
     }
@@ -122,6 +129,7 @@ def main() -> None:
         "cpu_count": os.cpu_count(),
         "baseline_rev": args.baseline, "baseline": base, "current": cur,
         "speedup_shot": float(base["shot_s"]) / float(cur["shot_s"]),  # type: ignore[arg-type]
+        "speedup_process": float(base["process_s"]) / float(cur["process_s"]),  # type: ignore[arg-type]
     }))  # fmt: skip
 
 

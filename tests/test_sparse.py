@@ -337,6 +337,25 @@ def test_laplace_training_filters_by_predicted_uncertainty(
     assert sparse.to_csv().splitlines()[0] == "x,y,z_m,texture,kept,uncertainty"
     off = sparse_from_batch(net, card, batch, texture_threshold=0.0, max_uncertainty=np.inf)
     assert off.kept.all()
+    # Stacks assembled batch by batch into one buffer, or only some rows, give the same
+    # numbers as the whole array, and the texture-only run leaves the untextured lenses out.
+    z_b, u_b = predict_stacks_with_uncertainty(net, batch, batch_size=3)
+    np.testing.assert_array_equal(z_b, z)
+    np.testing.assert_array_equal(u_b, u)
+    rows = np.array([len(z) - 1, 0, 2])
+    z_r, u_r = predict_stacks_with_uncertainty(net, batch, batch_size=2, rows=rows)
+    np.testing.assert_array_equal(z_r, z[rows])
+    np.testing.assert_array_equal(u_r, u[rows])
+    thr = float(np.quantile(batch.texture, 0.4))
+    full = sparse_from_batch(net, card, batch, texture_threshold=thr, max_uncertainty=np.inf)
+    some = sparse_from_batch(net, card, batch, texture_threshold=thr, max_uncertainty=np.inf,
+                             textured_only=True)  # fmt: skip
+    textured = batch.texture >= thr
+    assert 0 < textured.sum() < len(batch)
+    np.testing.assert_array_equal(some.kept, full.kept)
+    np.testing.assert_array_equal(some.z_m[textured], full.z_m[textured])
+    np.testing.assert_array_equal(some.uncertainty[textured], full.uncertainty[textured])
+    assert np.isnan(some.z_m[~textured]).all() and np.isnan(some.uncertainty[~textured]).all()
     # A depth-only fine-tune of an uncertainty model would let that channel go stale.
     with pytest.raises(PlenodepthError, match="laplace-nll"):
         train(tiny_dataset, tmp_path / "ft",

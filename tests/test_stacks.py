@@ -19,6 +19,7 @@ from plenodepth.stacks import (
     StackBatch,
     capture_stacks,
     demosaic,
+    demosaic_capture,
     extract_crops,
     flower_stacks,
     stack_lenses,
@@ -471,6 +472,32 @@ def test_capture_stacks_one_call() -> None:
         batch.rings = 2  # type: ignore[misc]
     opencv = capture_stacks(capture, rings=0, demosaic_method="opencv")
     assert opencv.stacks.shape[1] == 3
+
+
+def test_stacks_are_assembled_from_each_lens_crop_on_demand() -> None:
+    """The unassembled batch (crops once per lens + member rows) gives the very stacks that
+    flower_stacks builds, whole, by rows, and through a reused buffer."""
+    capture = _synthetic_capture()
+    batch = capture_stacks(capture, rings=1)
+    image = demosaic_capture(capture)
+    whole, lens_index = flower_stacks(image, capture.grid, rings=1)
+    assert np.array_equal(lens_index, batch.lens_index)
+    assert np.array_equal(batch.stacks, whole)
+    # Every lens is cropped once: fewer crops than stack members, each member a crop row.
+    assert len(batch.crops) < batch.members.size and batch.channels == 21
+    rows = np.array([5, 0, len(batch) - 1, 5])
+    assert np.array_equal(batch.gather(rows), whole[rows])
+    buffer = np.full((8, 21, 23, 23), np.nan, np.float32)
+    got = batch.gather(rows, out=buffer)
+    assert np.shares_memory(got, buffer) and np.array_equal(got, whole[rows])
+    assert np.isnan(buffer[len(rows):]).all()  # only the rows asked for are written
+    with pytest.raises(ValueError, match="cannot hold"):
+        batch.gather(np.arange(9), out=buffer)
+    with pytest.raises(ValueError, match="cannot hold"):
+        batch.gather(rows, out=buffer.astype(np.float64))
+    u8 = capture_stacks(capture, rings=1, dtype=np.uint8)
+    # Quantising the crops equals quantising the assembled stacks.
+    assert np.array_equal(u8.stacks, to_uint8(whole))
 
 
 def test_lens_mask_from_grid_radius_and_border() -> None:

@@ -160,28 +160,83 @@ def _check_envelope(
         )
 
 
+#: Stacks per inference batch on the CPU: 512 keeps a batch's activations in cache (a full
+#: 2048^2 r5-like shot, 2 cores: 0.92-0.98 s at 512, 1.26-1.45 s at 2048, the same outputs
+#: bit for bit); accelerators take bigger batches.
+CPU_BATCH_SIZE = 512
+ACCELERATOR_BATCH_SIZE = 4096
+
+
+def inference_batch_size(device: str | torch.device = "cpu") -> int:
+    """Default stacks per batch for inference on ``device``."""
+    return CPU_BATCH_SIZE if torch.device(device).type == "cpu" else ACCELERATOR_BATCH_SIZE
+
+
 def predict_stacks(
-    model: MicrolensDepthNet, stacks: np.ndarray, batch_size: int = 2048, device: str = "cpu"
+    model: MicrolensDepthNet,
+    stacks: np.ndarray,
+    batch_size: int | None = None,
+    device: str = "cpu",
 ) -> np.ndarray:
     """Centre-lens depth [m] of ``(N, C, S, S)`` uint8 or float [0, 1] stacks, batched."""
     return predict_stacks_with_uncertainty(model, stacks, batch_size, device)[0]
 
 
-@torch.inference_mode()
 def predict_stacks_with_uncertainty(
-    model: MicrolensDepthNet, stacks: np.ndarray, batch_size: int = 2048, device: str = "cpu"
+    model: MicrolensDepthNet,
+    stacks: np.ndarray | StackBatch | Any,
+    batch_size: int | None = None,
+    device: str = "cpu",
+    rows: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Centre-lens depth [m] and relative uncertainty (None for a model without that channel,
-    see :meth:`MicrolensDepthNet.relative_uncertainty`) of ``(N, C, S, S)`` stacks."""
+    see :meth:`MicrolensDepthNet.relative_uncertainty`) of ``(N, C, S, S)`` stacks, in batches
+    of ``batch_size`` (default :func:`inference_batch_size`).
+
+    ``stacks`` may be a :class:`~plenodepth.stacks.StackBatch`, whose stacks are then assembled
+    one batch at a time into one reused buffer; ``rows`` (indices) restricts the prediction to
+    those stacks, and the results are ``(len(rows),)``.
+    """
+    batch_size = batch_size or inference_batch_size(device)
+    n = len(stacks) if rows is None else len(rows)
+    from ..stacks.crops import StackBatch
+
+    if not isinstance(stacks, StackBatch):  # an array, a memory map or a lazy row view
+        array = stacks
+
+        def fetch(s: int, e: int) -> np.ndarray:
+            return array[s:e] if rows is None else array[rows[s:e]]
+    else:
+        batch = stacks
+        index = np.arange(len(batch)) if rows is None else np.asarray(rows, dtype=np.intp)
+        item = (batch.channels, batch.size, batch.size)
+        buffer = np.empty((min(batch_size, max(n, 1)), *item), dtype=batch.crops.dtype)
+
+        def fetch(s: int, e: int) -> np.ndarray:
+            return batch.gather(index[s:e], out=buffer)
+
+    return _predict(model, n, fetch, batch_size, device)
+
+
+@torch.inference_mode()
+def _predict(
+    model: MicrolensDepthNet,
+    n: int,
+    fetch: Any,
+    batch_size: int,
+    device: str,
+) -> tuple[np.ndarray, np.ndarray | None]:
     model.eval()
-    z = np.empty(len(stacks), dtype=np.float32)
-    unc = np.empty(len(stacks), dtype=np.float32) if model.config.uncertainty else None
-    for s in range(0, len(stacks), batch_size):
-        x = torch.from_numpy(unit_float(stacks[s : s + batch_size])).to(device)
+    z = np.empty(n, dtype=np.float32)
+    unc = np.empty(n, dtype=np.float32) if model.config.uncertainty else None
+    for s in range(0, n, batch_size):
+        e = min(n, s + batch_size)
+        x = torch.from_numpy(unit_float(fetch(s, e))).to(device)
         depth, u = model.centre_prediction(x)
-        z[s : s + len(x)] = depth.float().cpu().numpy()
+        # Copied out before the next fetch overwrites a reused input buffer.
+        z[s:e] = depth.float().cpu().numpy()
         if unc is not None and u is not None:
-            unc[s : s + len(x)] = u.float().cpu().numpy()
+            unc[s:e] = u.float().cpu().numpy()
     return z, unc
 
 
@@ -200,9 +255,10 @@ def sparse_from_batch(
     batch: StackBatch,
     texture_threshold: float | None = None,
     device: str = "cpu",
-    batch_size: int = 2048,
+    batch_size: int | None = None,
     max_uncertainty: float | None = None,
     camera: Camera | None = None,
+    textured_only: bool = False,
 ) -> SparseDepth:
     """Run the network on a capture's stacks; ``camera`` turns a camera-independent network's
     apparent virtual depth into metres (:mod:`plenodepth.sparse.target`).
@@ -211,21 +267,32 @@ def sparse_from_batch(
     also ``uncertainty <= max_uncertainty`` (default: the model card's, else
     :data:`DEFAULT_MAX_UNCERTAINTY`; ``inf`` turns it off). Should that leave fewer than
     :data:`MIN_KEPT_LENSES`, the most certain textured lenses are kept instead, with a warning.
+    ``textured_only`` runs the network only on the lenses that pass the texture filter (the
+    others could never be kept); their depth and uncertainty are NaN.
     """
     from ..stacks import DEFAULT_TEXTURE_THRESHOLD
 
     card = ModelCard.coerce(card)
-    raw, unc = predict_stacks_with_uncertainty(net, batch.stacks, batch_size, device)
-    # The filter reads the network's own uncertainty (relative, in its target quantity: what the
-    # card's max_uncertainty was calibrated on); SparseDepth carries the metric one.
-    z, unc_m = target_to_metres(raw, unc, camera, net.config.target)
     thr = texture_threshold
     if thr is None:
         thr = card.texture_threshold
     if thr is None:
         thr = DEFAULT_TEXTURE_THRESHOLD
     texture = np.asarray(batch.texture, dtype=np.float32)
-    kept = (texture >= thr) & np.isfinite(z) & (z > 0)
+    textured = texture >= thr
+    if textured_only:
+        rows = np.flatnonzero(textured)
+        raw = np.full(len(batch), np.nan, dtype=np.float32)
+        unc = np.full(len(batch), np.nan, dtype=np.float32) if net.config.uncertainty else None
+        raw[rows], u = predict_stacks_with_uncertainty(net, batch, batch_size, device, rows)
+        if unc is not None and u is not None:
+            unc[rows] = u
+    else:
+        raw, unc = predict_stacks_with_uncertainty(net, batch, batch_size, device)
+    # The filter reads the network's own uncertainty (relative, in its target quantity: what the
+    # card's max_uncertainty was calibrated on); SparseDepth carries the metric one.
+    z, unc_m = target_to_metres(raw, unc, camera, net.config.target)
+    kept = textured & np.isfinite(z) & (z > 0)
     info: dict[str, Any] = {"texture_threshold": thr, "model": card.name}
     score = texture
     if unc is not None:
@@ -265,7 +332,7 @@ def predict(
     model: ModelSpec = None,
     texture_threshold: float | None = None,
     device: str = "cpu",
-    batch_size: int = 2048,
+    batch_size: int | None = None,
     max_uncertainty: float | None = None,
 ) -> SparseDepth:
     """Sparse metric depth of every complete flower stack in ``capture``.

@@ -61,6 +61,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
@@ -331,6 +332,68 @@ def _check_image_grid(image: NDArray[Any], grid: MicrolensGrid, what: str) -> No
                          f"{grid.image_size[1]} images")
 
 
+def flower_crops(
+    image: NDArray[Any],
+    grid: MicrolensGrid,
+    rings: int = 1,
+    size: int = DEFAULT_SIZE,
+    sampling: Sampling = DEFAULT_SAMPLING,
+    lens_index: NDArray[np.intp] | None = None,
+    target_pitch_px: float | None = CANONICAL_PITCH_PX,
+) -> tuple[NDArray[Any], NDArray[np.intp], NDArray[np.intp]]:
+    """The flower stacks around ``lens_index`` as ``(crops, members, lens_index)``, unassembled.
+
+    ``crops`` ``(M, 3, S, S)`` holds every lens that any stack needs, once; ``members`` ``(N, K)``
+    are rows of ``crops`` (member ``k`` of stack ``n``, in :meth:`MicrolensGrid.stack_members`
+    order). A full-sensor r5-like shot's assembled stacks take 364 MB of float32 that each
+    neighbour repeats seven times; inference assembles a few hundred at a time instead
+    (:func:`gather_stacks`), and :func:`flower_stacks` assembles them all. Arguments as there.
+    """
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"flower stacks need an (H, W, 3) RGB image, got shape {image.shape}")
+    _check_image_grid(image, grid, "image")
+    if rings not in (0, 1, 2):
+        raise ValueError(f"rings must be 0, 1 or 2, got {rings}")
+    if lens_index is None:
+        lens_index = stack_lenses(grid, rings, size, target_pitch_px)
+    lens_index = np.asarray(lens_index, dtype=np.intp)
+    members = grid.stack_members(rings)[lens_index]  # (N, K)
+    if np.any(members < 0):
+        raise ValueError("some requested stacks have members off the image; use stack_lenses")
+    needed, position = np.unique(members, return_inverse=True)
+    scale = stack_scale(grid.pitch_px, target_pitch_px)
+    crops = extract_crops(image, grid.centres[needed], size, sampling, scale)  # each lens once
+    return crops, position.reshape(members.shape).astype(np.intp), lens_index
+
+
+def gather_stacks(
+    crops: NDArray[Any],
+    members: NDArray[np.intp],
+    rows: NDArray[np.intp] | slice | None = None,
+    out: NDArray[Any] | None = None,
+) -> NDArray[Any]:
+    """Assemble flower stacks ``(n, 3 K, S, S)`` from :func:`flower_crops`' output.
+
+    ``rows`` picks stacks (default all); ``out``, when given, is a buffer of at least ``n``
+    stacks of the crops' dtype that the result is a view of (inference reuses one, so no
+    per-batch allocation or page faults).
+    """
+    pos = members if rows is None else members[rows]
+    n, k = pos.shape
+    item = crops.shape[1:]
+    if out is None:
+        buf = np.empty((n, k, *item), dtype=crops.dtype)
+    else:
+        if out.dtype != crops.dtype or len(out) < n or out[0].size != k * crops[0].size:
+            raise ValueError(f"stack buffer {out.shape} {out.dtype} cannot hold {n} stacks "
+                             f"of {k} x {item} {crops.dtype}")  # fmt: skip
+        buf = out[:n].reshape(n, k, *item)
+    # mode="clip" writes straight into the buffer (the default "raise" goes through a
+    # temporary, twice the copying); the rows come from np.unique and are all valid.
+    np.take(crops, pos, axis=0, out=buf, mode="clip")
+    return buf.reshape(n, k * item[0], *item[1:])
+
+
 def flower_stacks(
     image: NDArray[Any],
     grid: MicrolensGrid,
@@ -348,26 +411,10 @@ def flower_stacks(
     canonical pitch; ``None``: native pixels), see the module docs. dtype as for
     :func:`extract_crops`: uint8 stays uint8 (the on-disk format), float becomes float32.
     """
-    if image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(f"flower stacks need an (H, W, 3) RGB image, got shape {image.shape}")
-    _check_image_grid(image, grid, "image")
-    if rings not in (0, 1, 2):
-        raise ValueError(f"rings must be 0, 1 or 2, got {rings}")
-    if lens_index is None:
-        lens_index = stack_lenses(grid, rings, size, target_pitch_px)
-    lens_index = np.asarray(lens_index, dtype=np.intp)
-    members = grid.stack_members(rings)[lens_index]  # (N, K)
-    if np.any(members < 0):
-        raise ValueError("some requested stacks have members off the image; use stack_lenses")
-    needed, position = np.unique(members, return_inverse=True)
-    scale = stack_scale(grid.pitch_px, target_pitch_px)
-    crops = extract_crops(image, grid.centres[needed], size, sampling, scale)  # each lens once
-    n, k = members.shape
-    stacks = np.empty((n, k, *crops.shape[1:]), dtype=crops.dtype)  # (N, K, 3, S, S)
-    # mode="clip" writes straight into ``stacks`` (the default "raise" goes through a buffer,
-    # twice the copying); the indices come from np.unique and are all valid.
-    np.take(crops, position.reshape(members.shape), axis=0, out=stacks, mode="clip")
-    return stacks.reshape(n, k * 3, size, size), lens_index
+    crops, members, lens_index = flower_crops(
+        image, grid, rings, size, sampling, lens_index, target_pitch_px
+    )
+    return gather_stacks(crops, members), lens_index
 
 
 # --------------------------------------------------------------------------- targets
@@ -491,13 +538,17 @@ def demosaic_capture(
 class StackBatch:
     """Every flower stack of one capture, ready for the Microlens Depth Network.
 
-    ``stacks`` ``(N, 3 K, S, S)`` (float32 in [0, 1] or uint8), ``lens_index`` ``(N,)`` into the
-    grid, ``centres`` ``(N, 2)`` micro-image centres (x, y) px, ``lens_types`` ``(N,)``,
-    ``texture`` ``(N,)`` (:func:`texture_score`), ``image`` the demosaiced ``(H, W, 3)`` float32,
-    ``scale`` the source pixels per stack pixel (:func:`stack_scale`; 1.0 = native crops).
+    The stacks are kept unassembled (:func:`flower_crops`): ``crops`` ``(M, 3, S, S)`` (float32
+    in [0, 1] or uint8), each lens once, and ``members`` ``(N, K)`` rows of ``crops``;
+    :meth:`gather` assembles some, :attr:`stacks` all ``(N, 3 K, S, S)`` (built on first use).
+    ``lens_index`` ``(N,)`` into the grid, ``centres`` ``(N, 2)`` micro-image centres (x, y) px,
+    ``lens_types`` ``(N,)``, ``texture`` ``(N,)`` (:func:`texture_score` of the centre crop),
+    ``image`` the demosaiced ``(H, W, 3)`` float32, ``scale`` the source pixels per stack pixel
+    (:func:`stack_scale`; 1.0 = native crops).
     """
 
-    stacks: NDArray[Any]
+    crops: NDArray[Any]
+    members: NDArray[np.intp]
     lens_index: NDArray[np.intp]
     centres: NDArray[np.float64]
     lens_types: NDArray[np.int64]
@@ -510,6 +561,23 @@ class StackBatch:
 
     def __len__(self) -> int:
         return len(self.lens_index)
+
+    @property
+    def channels(self) -> int:
+        """Input channels of one stack (3 K)."""
+        return int(self.members.shape[1] * self.crops.shape[1])
+
+    @cached_property
+    def stacks(self) -> NDArray[Any]:
+        """All stacks ``(N, 3 K, S, S)``, assembled once (training sets; inference gathers)."""
+        return gather_stacks(self.crops, self.members)
+
+    def gather(
+        self, rows: NDArray[np.intp] | slice | None = None, out: NDArray[Any] | None = None
+    ) -> NDArray[Any]:
+        """Stacks ``rows`` (default all) ``(n, 3 K, S, S)``, into ``out`` if given
+        (:func:`gather_stacks`)."""
+        return gather_stacks(self.crops, self.members, rows, out)
 
     def batches(self, batch_size: int) -> Iterator[slice]:
         """Slices of at most ``batch_size`` stacks, in order (for chunked inference)."""
@@ -557,14 +625,15 @@ def capture_stacks(
     if image is None:
         image = demosaic_capture(capture, demosaic_method)
     grid = capture.grid
-    stacks, lens_index = flower_stacks(
+    crops, members, lens_index = flower_crops(
         image, grid, rings, size, sampling, target_pitch_px=target_pitch_px
     )
-    texture = texture_score(stacks[:, :3])
+    texture = texture_score(crops[members[:, 0]])  # the centre lens of each stack
     if dtype == np.uint8:
-        stacks = to_uint8(stacks)
+        crops = to_uint8(crops)  # quantising each crop once equals quantising the stacks
     return StackBatch(
-        stacks=stacks,
+        crops=crops,
+        members=members,
         lens_index=lens_index,
         centres=grid.centres[lens_index],
         lens_types=grid.types[lens_index],
