@@ -20,8 +20,9 @@ lens types at v 1.9 / 2.9 / 4.6 in a shuffled order), never drawn in training. A
 the model's envelope (or a metric model's camera) is reported as refused, with the reason.
 
 ``python benchmarks/eval_cameras.py [--model M] [--captures 4] [--size 768] [--samples 16]
-[--cameras r5-like,unseen] [--cache DIR]`` (``--cache``: keep the rendered captures there and
-reuse them on the next run).
+[--cameras r5-like,unseen] [--cache DIR] [--seed 93000]`` (``--cache``: keep the rendered captures
+there and reuse them on the next run; ``--seed``: another seed base for a set to choose settings
+on, so that the held-out set stays held out).
 """
 
 from __future__ import annotations
@@ -95,7 +96,7 @@ def evaluate_camera(
     name: str, k: int, args: argparse.Namespace, root: Path, textures: Path, pipe: Pipeline
 ) -> dict[str, object]:
     calib = calibration_for(name, args.size)
-    seed = SEED + 100_000 * k
+    seed = args.seed + 100_000 * k
     folder = root / f"{name}-{args.size}-{args.samples}-{seed}"
     if not (folder / f"scene_{args.captures - 1:04d}").is_dir():
         simulate_dataset(folder, args.captures, seed, camera=calib, samples=args.samples,
@@ -147,6 +148,9 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=16)
     ap.add_argument("--cameras", default=",".join(CAMERAS))
     ap.add_argument("--cache", default=None, help="folder to keep rendered captures in")
+    ap.add_argument("--seed", type=int, default=SEED,
+                    help=f"first seed of the first camera (default {SEED}, the held-out set; "
+                    "choose settings on another, e.g. 97000)")  # fmt: skip
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(args.cache) if args.cache else Path(tmp)

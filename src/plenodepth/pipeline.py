@@ -382,9 +382,13 @@ class Shot:
                              self.capture.grid)  # fmt: skip
             batch = self.stacks(net.config.rings)
             c = self.pipeline.config
+            # Of the stages after this one only the dense solver reads the lenses that the
+            # texture filter drops (weighted by their uncertainty); without it their depth would
+            # be computed for nothing (a third of the stacks of a full r5-like shot).
             return sparse_from_batch(
                 net, card, batch, c.texture_threshold, self.pipeline.device,
                 max_uncertainty=c.max_uncertainty, camera=self.capture.camera,
+                textured_only=c.dense != "solver",
             )  # fmt: skip
 
         return self.stage(f"network:{key}", run)
