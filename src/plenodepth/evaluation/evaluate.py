@@ -24,7 +24,18 @@ from .protocol import evaluate_captures
 from .report import figure_lines, hardware, load_average, write_report
 from .tables import legend, table_section, timing_table
 
-TABLE1 = ("random", "geometric", "network", "network-shipped", "prior-median", "dense-theil-sen")
+#: Table I: the baselines, our sparse network and our dense stages. ``dense-solver`` is what
+#: ``predict`` ships (``--dense solver``); ``dense-theil-sen`` is the paper's dense pipeline
+#: (``--dense align``), kept beside it so that the table shows what the solver changed.
+TABLE1 = (
+    "random",
+    "geometric",
+    "network",
+    "network-shipped",
+    "prior-median",
+    "dense-solver",
+    "dense-theil-sen",
+)
 SPARSE_ABLATIONS = (
     "network",
     "network-rings0",

@@ -211,8 +211,9 @@ def _qualitative(ctx: CaptureContext, preds: Mapping[str, Any]) -> dict[str, Any
     if "prior-median" in preds:
         q["prior"] = preds["prior-median"].depth
     dense = next(
-        (n for n in ("dense-theil-sen", *preds) if n.startswith("dense-") and n in preds), None
-    )
+        (n for n in ("dense-solver", "dense-theil-sen", *preds)
+         if n.startswith("dense-") and n in preds), None,
+    )  # fmt: skip
     if dense is not None:
         q["dense"] = preds[dense].depth
         q["dense_name"] = dense
