@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from plenodepth.capture import Capture, load_capture
+from plenodepth.dense.fusion import Evidence
+from plenodepth.dense.solver import DenseSolution, densify
+from plenodepth.pipeline import Shot
 from plenodepth.simulate import Scene, render_capture
 from plenodepth.simulate.dataset import resolve_camera
+from plenodepth.sparse_depth import SparseDepth
 
 
 def capture_for(kind: str, seed: int, size: int, samples: int, cache: str | None) -> Capture:
@@ -73,6 +78,27 @@ def rel_error(depth: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray
     err = np.zeros(gt.shape, np.float64)
     err[ok] = np.abs(depth[ok] - gt[ok]) / gt[ok]
     return err, ok
+
+
+def untextured_dropped(sparse: SparseDepth) -> SparseDepth:
+    """``sparse`` as it would be if the network were not run on lenses whose texture score is
+    below the texture threshold: their depth and uncertainty become NaN (so
+    :func:`plenodepth.dense.fusion.evidence` leaves them out); the kept set is unchanged (the
+    texture filter already drops them)."""
+    thr = float(sparse.info["texture_threshold"])
+    flat = np.asarray(sparse.texture) < thr
+    unc = None if sparse.uncertainty is None else np.where(flat, np.nan, sparse.uncertainty)
+    return replace(sparse, z_m=np.where(flat, np.nan, sparse.z_m).astype(np.float32),
+                   uncertainty=unc, kept=sparse.kept & ~flat)  # fmt: skip
+
+
+def solve_points(shot: Shot, pts: Evidence) -> DenseSolution:
+    """The dense solver on ``pts`` with exactly the arguments of the pipeline's solver stage
+    (no monocular prior: the benchmarks use the guided prior, which the solver ignores)."""
+    return densify(
+        shot.natural("network"), pts.xy, pts.z_m, pts.sigma, shot.capture.grid.pitch_px,
+        min_inv_depth=1.0 / shot.pipeline.config.max_range_m,
+    )  # fmt: skip
 
 
 def seconds(fn, *args, **kwargs):  # noqa: ANN001, ANN201 - tiny timing helper

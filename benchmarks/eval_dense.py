@@ -3,7 +3,7 @@
 Renders ``--captures`` random r5-like scenes (seeds ``--seed`` + i, default 91000 + i) and
 ``--rgbd`` placements of the Middlebury Motorcycle RGB-D pair (seeds ``--rgbd-seed`` + i,
 default 93000 + i), none used to choose or calibrate anything (the calibration captures are
-92000-92005 and 94000-94001, see calibrate_dense.py), runs the shipped network and prints ONE
+92000-92011 and 94000-94004, see calibrate_dense.py), runs the shipped network and prints ONE
 JSON line: one block per set (``random``, ``rgbd``) and one for the timing, pooled over pixels:
 
 * ``sparse_kept``: MARE / delta1 of the kept lenses and their coverage (share of lenses);
@@ -12,6 +12,8 @@ JSON line: one block per set (``random``, ``rgbd``) and one for the timing, pool
 * ``current``: today's dense stage (guided prior + Theil-Sen, ``--dense align``);
 * ``solver`` / ``solver_fused``: the dense solver on the network's points / fused with the
   geometric points (``--dense solver [--dense-evidence fused]``);
+* ``solver_textured``: the solver with the network's points restricted to lenses whose texture
+  score passes the texture threshold (as if the network were not run on the others);
 * per method ``mare``, ``delta1``, ``edge_mare`` (pixels within 8 px of an exact depth
   discontinuity of depth_gt), ``coverage`` (share of valid GT pixels with a depth);
 * ``uncertainty``: the solver's predicted expected error against the measured mean error per
@@ -35,12 +37,20 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _dense_common import capture_for, edge_band, nn_fill, rel_error  # noqa: E402
+from _dense_common import (  # noqa: E402
+    capture_for,
+    edge_band,
+    nn_fill,
+    rel_error,
+    solve_points,
+    untextured_dropped,
+)
 
+from plenodepth.dense.fusion import evidence  # noqa: E402
 from plenodepth.metrics import depth_metrics  # noqa: E402
 from plenodepth.pipeline import Pipeline, PipelineConfig  # noqa: E402
 
-METHODS = ("nn_fill", "current", "solver", "solver_fused")
+METHODS = ("nn_fill", "current", "solver", "solver_textured", "solver_fused")
 LIMITS = (0.05, 0.1, 0.15, 0.2, 0.3)
 
 
@@ -83,7 +93,7 @@ def evaluate_set(kind: str, seeds: list[int], args: argparse.Namespace) -> dict[
     pipe = Pipeline(PipelineConfig(prior="guided", device="cpu"))
     pools = {m: Pool() for m in METHODS}
     zs, gs, geo_z, geo_g = [], [], [], []
-    lens_total = lens_kept = geo_kept = 0
+    lens_total = lens_kept = geo_kept = points_all = points_textured = 0
     pred_unc, meas_err = [], []
     band_share = []
     for seed in seeds:
@@ -103,6 +113,11 @@ def evaluate_set(kind: str, seeds: list[int], args: argparse.Namespace) -> dict[
         sol = shot.solver("network", "sparse")
         pools["solver"].add(sol.depth, gt, band)
         pools["solver_fused"].add(shot.solver("network", "fused").depth, gt, band)
+        # The network run only on lenses that pass the texture threshold (the others NaN).
+        textured = evidence(untextured_dropped(sparse))
+        pools["solver_textured"].add(solve_points(shot, textured).depth, gt, band)
+        points_all += len(evidence(sparse))
+        points_textured += len(textured)
         geo = shot.sparse("geometric").selected()
         geo_z.append(geo.z_m)
         geo_g.append(geo.gt_at(gt))
@@ -117,6 +132,7 @@ def evaluate_set(kind: str, seeds: list[int], args: argparse.Namespace) -> dict[
         "sparse_kept": {"mare": round(kept["mare"], 4), "delta1": round(kept["delta1"], 4),
                         "coverage": round(lens_kept / max(lens_total, 1), 4)},
         "edge_band_share": round(float(np.mean(band_share)), 4),
+        "solver_points": {"all": points_all, "textured": points_textured},
     }  # fmt: skip
     geo_m = depth_metrics(np.concatenate(geo_z), np.concatenate(geo_g))
     out["geometric_kept"] = {"mare": round(geo_m["mare"], 4), "delta1": round(geo_m["delta1"], 4),
@@ -132,6 +148,7 @@ def evaluate_set(kind: str, seeds: list[int], args: argparse.Namespace) -> dict[
         "edge_solver_over_current": round(
             res["solver"]["edge_mare"] / res["current"]["edge_mare"], 3
         ),
+        "textured_over_all": round(res["solver_textured"]["mare"] / s, 3),
     }
     return out
 
