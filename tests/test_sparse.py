@@ -346,6 +346,14 @@ def test_laplace_training_filters_by_predicted_uncertainty(
     z_r, u_r = predict_stacks_with_uncertainty(net, batch, batch_size=2, rows=rows)
     np.testing.assert_array_equal(z_r, z[rows])
     np.testing.assert_array_equal(u_r, u[rows])
+    # The accelerator path (crops uploaded once, stacks gathered by torch indexing), on the CPU.
+    z_d, u_d = predict_stacks_with_uncertainty(net, batch, batch_size=2, rows=rows,
+                                               gather_on_device=True)  # fmt: skip
+    np.testing.assert_array_equal(z_d, z[rows])
+    np.testing.assert_array_equal(u_d, u[rows])
+    u8 = capture_stacks(cap, rings=1, size=23, dtype=np.uint8)
+    z_u8, _ = predict_stacks_with_uncertainty(net, u8, gather_on_device=True)
+    np.testing.assert_array_equal(z_u8, predict_stacks_with_uncertainty(net, u8.stacks)[0])
     thr = float(np.quantile(batch.texture, 0.4))
     full = sparse_from_batch(net, card, batch, texture_threshold=thr, max_uncertainty=np.inf)
     some = sparse_from_batch(net, card, batch, texture_threshold=thr, max_uncertainty=np.inf,

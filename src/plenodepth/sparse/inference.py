@@ -5,7 +5,7 @@ from __future__ import annotations
 import functools
 import os
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -188,51 +188,66 @@ def predict_stacks_with_uncertainty(
     batch_size: int | None = None,
     device: str = "cpu",
     rows: np.ndarray | None = None,
+    gather_on_device: bool | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Centre-lens depth [m] and relative uncertainty (None for a model without that channel,
     see :meth:`MicrolensDepthNet.relative_uncertainty`) of ``(N, C, S, S)`` stacks, in batches
     of ``batch_size`` (default :func:`inference_batch_size`).
 
     ``stacks`` may be a :class:`~plenodepth.stacks.StackBatch`, whose stacks are then assembled
-    one batch at a time into one reused buffer; ``rows`` (indices) restricts the prediction to
-    those stacks, and the results are ``(len(rows),)``.
+    one batch at a time: on the CPU into one reused numpy buffer, on an accelerator (or with
+    ``gather_on_device``) by torch indexing of the lens crops uploaded once (a seventh of the
+    bytes of the assembled stacks). ``rows`` (indices) restricts the prediction to those stacks,
+    and the results are ``(len(rows),)``.
     """
-    batch_size = batch_size or inference_batch_size(device)
-    n = len(stacks) if rows is None else len(rows)
     from ..stacks.crops import StackBatch
 
+    batch_size = batch_size or inference_batch_size(device)
+    n = len(stacks) if rows is None else len(rows)
+    dev = torch.device(device)
+    fetch: Callable[[int, int], torch.Tensor]
     if not isinstance(stacks, StackBatch):  # an array, a memory map or a lazy row view
         array = stacks
 
-        def fetch(s: int, e: int) -> np.ndarray:
-            return array[s:e] if rows is None else array[rows[s:e]]
+        def fetch(s: int, e: int) -> torch.Tensor:
+            x = array[s:e] if rows is None else array[rows[s:e]]
+            return torch.from_numpy(unit_float(x)).to(dev)
+    elif gather_on_device or (gather_on_device is None and dev.type != "cpu"):
+        index = torch.as_tensor(
+            stacks.members if rows is None else stacks.members[np.asarray(rows, np.intp)],
+            dtype=torch.int64, device=dev,
+        )  # fmt: skip
+        crops = torch.as_tensor(stacks.crops, device=dev)
+        crops = crops.float().div_(255.0) if crops.dtype == torch.uint8 else crops.float()
+
+        def fetch(s: int, e: int) -> torch.Tensor:
+            return crops[index[s:e]].flatten(1, 2)  # (n, K, 3, S, S) -> (n, 3 K, S, S)
     else:
         batch = stacks
-        index = np.arange(len(batch)) if rows is None else np.asarray(rows, dtype=np.intp)
+        index_np = np.arange(len(batch)) if rows is None else np.asarray(rows, dtype=np.intp)
         item = (batch.channels, batch.size, batch.size)
         buffer = np.empty((min(batch_size, max(n, 1)), *item), dtype=batch.crops.dtype)
 
-        def fetch(s: int, e: int) -> np.ndarray:
-            return batch.gather(index[s:e], out=buffer)
+        def fetch(s: int, e: int) -> torch.Tensor:
+            return torch.from_numpy(unit_float(batch.gather(index_np[s:e], out=buffer))).to(dev)
 
-    return _predict(model, n, fetch, batch_size, device)
+    return _predict(model, n, fetch, batch_size)
 
 
 @torch.inference_mode()
 def _predict(
     model: MicrolensDepthNet,
     n: int,
-    fetch: Any,
+    fetch: Callable[[int, int], torch.Tensor],
     batch_size: int,
-    device: str,
 ) -> tuple[np.ndarray, np.ndarray | None]:
+    """The network over stacks ``fetch(start, end)`` (tensors on the model's device)."""
     model.eval()
     z = np.empty(n, dtype=np.float32)
     unc = np.empty(n, dtype=np.float32) if model.config.uncertainty else None
     for s in range(0, n, batch_size):
         e = min(n, s + batch_size)
-        x = torch.from_numpy(unit_float(fetch(s, e))).to(device)
-        depth, u = model.centre_prediction(x)
+        depth, u = model.centre_prediction(fetch(s, e))
         # Copied out before the next fetch overwrites a reused input buffer.
         z[s:e] = depth.float().cpu().numpy()
         if unc is not None and u is not None:
