@@ -200,3 +200,28 @@ def test_calibrated_sigma_from_each_method() -> None:
     assert len(evidence(net)) == 3  # a predicted uncertainty: every lens, weighted
     geo = SparseDepth(**base, score=np.array([0.6, 0.3, 0.1], np.float32), method="geometric")
     assert len(evidence(geo)) == 2 and np.all(np.diff(calibrated_sigma(geo)) > 0)
+
+
+def test_lenses_without_a_depth_are_left_out_and_filled_from_their_neighbours() -> None:
+    # The network skips lenses below the texture threshold: their depth and uncertainty are
+    # NaN. Evidence must leave them out (not weight them as a guess), and the solver must fill
+    # their area from the lenses around it: here a slanted plane, exact at the other lenses.
+    h, w = 72, 96
+    xy = hex_points(h, w)
+    inv = 1.0 + 0.004 * xy[:, 0] + 0.002 * xy[:, 1]
+    flat = np.hypot(xy[:, 0] - 48, xy[:, 1] - 36) < 18  # a textureless patch, 2-3 lenses wide
+    assert flat.sum() >= 6
+    z = np.where(flat, np.nan, 1.0 / inv).astype(np.float32)
+    unc = np.where(flat, np.nan, 0.02).astype(np.float32)
+    texture = np.where(flat, 0.0, 1.0).astype(np.float32)
+    sparse = SparseDepth(xy=xy, z_m=z, texture=texture, kept=~flat, lens_index=np.arange(len(z)),
+                         method="network", uncertainty=unc)  # fmt: skip
+    ev = evidence(sparse)
+    assert len(ev) == int((~flat).sum()) and not np.isin(ev.lens_index, np.flatnonzero(flat)).any()
+    assert np.all(np.isfinite(ev.sigma)) and np.all(np.isfinite(ev.z_m))
+    img = np.full((h, w, 3), 128, np.uint8)  # no image edge to stop the fill
+    sol = densify(img, ev.xy, ev.z_m, ev.sigma, PITCH)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    truth = 1.0 / (1.0 + 0.004 * xx + 0.002 * yy)
+    hole = np.hypot(xx - 48, yy - 36) < 12
+    assert np.nanmax(np.abs(sol.depth[hole] / truth[hole] - 1)) < 0.03
