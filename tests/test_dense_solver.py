@@ -225,3 +225,20 @@ def test_lenses_without_a_depth_are_left_out_and_filled_from_their_neighbours() 
     truth = 1.0 / (1.0 + 0.004 * xx + 0.002 * yy)
     hole = np.hypot(xx - 48, yy - 36) < 12
     assert np.nanmax(np.abs(sol.depth[hole] / truth[hole] - 1)) < 0.03
+
+
+def test_an_area_far_from_every_point_gets_the_nearest_evidence_and_a_high_uncertainty() -> None:
+    # A textureless area many lenses wide whose lenses carry no depth (the network skips lenses
+    # below the texture threshold): no point reaches it through the smoother or the few-pitch
+    # fallback. It must still get the depth of the nearest evidence (here the only depth there
+    # is), not the clip bound, and the uncertainty map must call it the least certain area.
+    h, w = 48, 480  # 40 pitches wide
+    img = np.full((h, w, 3), 128, np.uint8)
+    img[:, :40] = textured(h, 40, seed=6)
+    xy = hex_points(h, w)
+    xy = xy[xy[:, 0] < 40]  # points only in the first ~3 pitches
+    sol = densify(img, xy, np.full(len(xy), 1.0), np.full(len(xy), 0.03), PITCH)
+    far = sol.depth[:, 300:]  # over 20 pitches from the nearest point
+    np.testing.assert_allclose(far, 1.0, rtol=0.01)
+    assert np.nanmin(sol.uncertainty[:, 300:]) >= np.nanmax(sol.uncertainty[:, :30])
+    assert np.nanmin(sol.uncertainty[:, 300:]) == pytest.approx(calibrate_score(np.array([1e6]))[0])

@@ -116,6 +116,10 @@ class DenseSolution:
 # Building blocks
 # --------------------------------------------------------------------------------------------
 
+#: Weight of each coarser pyramid level of the fallback relative to the finer one: small, so a
+#: coarser level decides only pixels the finer one leaves (almost) without evidence.
+COARSER = 1e-3
+
 
 def _splat(shape: tuple[int, int], xi: NDArray[np.intp], yi: NDArray[np.intp],
            values: NDArray[np.float64]) -> NDArray[np.float32]:  # fmt: skip
@@ -141,7 +145,17 @@ def _smooth(guide: NDArray[np.uint8], img: NDArray[np.float32], cfg: SolverConfi
 
 def _coarse_average(splat: NDArray[np.float32], cfg: SolverConfig) -> NDArray[np.float32]:
     """The splatted sums averaged over about ``fallback_pitches`` pitches (pyramid: area
-    down-sampling, a Gaussian, linear up-sampling): a local mean, like the smoother's output."""
+    down-sampling, a Gaussian, linear up-sampling): a local mean, like the smoother's output.
+
+    A Gaussian of a few pitches does not reach everywhere: a textureless area many lenses wide
+    whose lenses carry no depth (the network skips lenses below the texture threshold) would get
+    no weight at all and end at the clip bound of :func:`densify` (measured: 8.9 % of one
+    held-out capture's pixels at twice the farthest point). So the coarse grid is also
+    *pulled* up a pyramid of halvings down to a cell or two and *pushed* back, each coarser level
+    added with a factor ``COARSER`` that only matters where the finer one has (almost) no
+    weight: every pixel then averages the nearest evidence that exists, at the scale where it
+    first appears, and its tiny weight tells the uncertainty map so.
+    """
     import cv2
 
     h, w = splat.shape[:2]
@@ -149,7 +163,17 @@ def _coarse_average(splat: NDArray[np.float32], cfg: SolverConfig) -> NDArray[np
     small = cv2.resize(splat, (max(1, w // step), max(1, h // step)), interpolation=cv2.INTER_AREA)
     small = small.reshape(small.shape[0], small.shape[1], -1)
     small = cv2.GaussianBlur(small, (0, 0), cfg.fallback_pitches, borderType=cv2.BORDER_REFLECT)
-    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR).reshape(splat.shape)
+    levels = [small]
+    while max(levels[-1].shape[:2]) > 2:
+        lh, lw = levels[-1].shape[:2]
+        down = cv2.resize(levels[-1], (max(1, lw // 2), max(1, lh // 2)),
+                          interpolation=cv2.INTER_AREA)  # fmt: skip
+        levels.append(down.reshape(down.shape[0], down.shape[1], -1))
+    for k in range(len(levels) - 2, -1, -1):
+        lh, lw = levels[k].shape[:2]
+        up = cv2.resize(levels[k + 1], (lw, lh), interpolation=cv2.INTER_LINEAR)
+        levels[k] = levels[k] + np.float32(COARSER) * up.reshape(levels[k].shape)
+    return cv2.resize(levels[0], (w, h), interpolation=cv2.INTER_LINEAR).reshape(splat.shape)
 
 
 def normalised_smooth(
@@ -173,7 +197,11 @@ def normalised_smooth(
     # weight; a faint, image-blind average over a few pitches takes over there only.
     out += np.float32(cfg.fallback_weight) * _coarse_average(splat, cfg)
     wsum = out[..., -1]
-    tiny = np.float32(1e-12 * max(float(wsum.max()), 1e-30))
+    # Only an exact zero is guarded: a pixel the pyramid fallback reaches at its third or fourth
+    # level has a weight of 1e-12 or less (the smoother's and the fallback's outputs are both
+    # linear in the splat, so their ratio stays a weighted average of point values however small
+    # the weight); a relative floor here would turn those pixels into the clip bound.
+    tiny = np.float32(np.finfo(np.float32).tiny)
     avg = out[..., :-1] / np.maximum(wsum, tiny)[..., None]
     return avg, np.maximum(wsum, 0.0)
 
