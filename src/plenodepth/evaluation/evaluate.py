@@ -26,7 +26,8 @@ from .tables import legend, table_section, timing_table
 
 #: Table I: the baselines, our sparse network and our dense stages. ``dense-solver`` is what
 #: ``predict`` ships (``--dense solver``); ``dense-theil-sen`` is the paper's dense pipeline
-#: (``--dense align``), kept beside it so that the table shows what the solver changed.
+#: (``--dense align``), kept beside it so that the table shows what the solver changed;
+#: ``dense-solver-shipped`` is the solver on the shipped weights' points (the benchmark only).
 TABLE1 = (
     "random",
     "geometric",
@@ -35,6 +36,7 @@ TABLE1 = (
     "prior-median",
     "dense-solver",
     "dense-theil-sen",
+    "dense-solver-shipped",
 )
 SPARSE_ABLATIONS = (
     "network",

@@ -19,7 +19,8 @@ Methods and what they predict
 ``dense-solver``    the dense solver (``predict --dense solver``): the network's points
                     densified by their calibrated uncertainties, edge-aware
                     (:mod:`plenodepth.dense.solver`); ``dense-solver-fused`` with the
-                    geometric points fused in
+                    geometric points fused in; ``dense-solver-shipped`` on the shipped
+                    weights' points (when the ``shipped`` model key is evaluated)
 
 Every method reads the stages of :class:`plenodepth.pipeline.Shot`, the same code path as
 ``plenodepth predict``. Stages shared between methods (demosaicing, stacks, the network, the
@@ -303,6 +304,13 @@ def build_methods(
             methods[name] = Method(
                 name, f"dense solver ({what}, edge-aware, confidence-weighted)", "dense",
                 "ours", solver_depth(evidence),
+            )  # fmt: skip
+        if "shipped" in model_keys:
+            # What ``plenodepth predict`` gives a user: the solver on the shipped weights' points
+            # (Table I's dense counterpart of ``network-shipped``).
+            methods["dense-solver-shipped"] = Method(
+                "dense-solver-shipped", "dense solver on the shipped weights' points", "dense",
+                "ours", solver_depth("sparse", "shipped"),
             )  # fmt: skip
         for a in aligners:
             if a not in ALIGN_METHODS:
