@@ -254,12 +254,17 @@ def test_predict_evaluate_and_the_pipeline_give_identical_numbers(
     np.testing.assert_array_equal(dense.depth, direct.depth)
     aligned = Pipeline(PipelineConfig(prior="guided", device="cpu", dense="align")).run(cap)
     np.testing.assert_array_equal(methods["dense-theil-sen"].run(ctx).depth, aligned.depth)
-    # Without the solver the network skips the untextured lenses: nothing after it reads them.
+    # The network skips the untextured lenses (NaN) and gives the others what it gives when it
+    # runs on every lens.
+    from plenodepth.sparse.inference import sparse_from_batch
+
     untextured = direct.sparse.texture < direct.sparse.info["texture_threshold"]
-    assert untextured.any() and np.isnan(aligned.sparse.z_m[untextured]).all()
-    assert np.isfinite(direct.sparse.z_m[untextured]).all()
-    np.testing.assert_array_equal(aligned.sparse.kept, direct.sparse.kept)
-    np.testing.assert_array_equal(aligned.sparse.z_m[~untextured], direct.sparse.z_m[~untextured])
+    assert untextured.any() and np.isnan(direct.sparse.z_m[untextured]).all()
+    net, card = shared.model("main", cap)
+    every = sparse_from_batch(net, card, ctx.stacks(net.config.rings))
+    assert np.isfinite(every.z_m[untextured]).all()
+    np.testing.assert_array_equal(every.kept, direct.sparse.kept)
+    np.testing.assert_array_equal(every.z_m[~untextured], direct.sparse.z_m[~untextured])
     expect = np.where(direct.sparse.kept, direct.sparse.z_m, np.nan)
     np.testing.assert_array_equal(network.depth, expect)
     # The command line writes the same map.

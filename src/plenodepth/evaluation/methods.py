@@ -8,7 +8,7 @@ Methods and what they predict
 ``geometric``       the classical multi-baseline matching baseline, at the lenses its confidence
                     filter keeps (the others count as missing, see ``coverage``)
 ``network``         the Microlens Depth Network (``network-KEY`` for other weights), at the lenses
-                    the texture filter keeps
+                    the texture filter keeps (it skips the others: NaN)
 ``prior-median``    the relative prior ALONE, scaled to ground truth by the median ratio (needs GT
                     scale, an oracle): the prior's inverse depth ``u`` becomes ``z_rel = 1 / u``
                     (``u <= 0`` is invalid) and ``z = s z_rel`` with ``s = median(gt / z_rel)``
