@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -80,16 +79,18 @@ def rel_error(depth: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return err, ok
 
 
-def untextured_dropped(sparse: SparseDepth) -> SparseDepth:
-    """``sparse`` as it would be if the network were not run on lenses whose texture score is
-    below the texture threshold: their depth and uncertainty become NaN (so
-    :func:`plenodepth.dense.fusion.evidence` leaves them out); the kept set is unchanged (the
-    texture filter already drops them)."""
-    thr = float(sparse.info["texture_threshold"])
-    flat = np.asarray(sparse.texture) < thr
-    unc = None if sparse.uncertainty is None else np.where(flat, np.nan, sparse.uncertainty)
-    return replace(sparse, z_m=np.where(flat, np.nan, sparse.z_m).astype(np.float32),
-                   uncertainty=unc, kept=sparse.kept & ~flat)  # fmt: skip
+def every_lens_sparse(shot: Shot) -> SparseDepth:
+    """The main network's sparse depth run on *every* lens, the untextured ones included (the
+    pipeline skips the lenses below the texture threshold; this is what it gave before), with
+    the pipeline's own filters and camera: the kept lenses and their depths are the same."""
+    from plenodepth.sparse.inference import sparse_from_batch
+
+    net, card = shot.pipeline.model("main", shot.capture)
+    c = shot.pipeline.config
+    return sparse_from_batch(
+        net, card, shot.stacks(net.config.rings), c.texture_threshold, shot.pipeline.device,
+        max_uncertainty=c.max_uncertainty, camera=shot.capture.camera, textured_only=False,
+    )  # fmt: skip
 
 
 def solve_points(shot: Shot, pts: Evidence) -> DenseSolution:

@@ -17,7 +17,8 @@ per pixel; eval_dense.py never uses these seeds) and prints ONE JSON line with
   gross errors); ``oracles``: the solver's MARE / delta1 / edge MARE when parts of its input are
   replaced by the truth (exact depth at every lens, at the textured or kept lenses only, at
   the kept or the other lenses with the network's values elsewhere; the true error as sigma;
-  the simulator's noise-free ``natural.png`` as the guide), and on the textured lenses alone.
+  the simulator's noise-free ``natural.png`` as the guide), and with the network run on every
+  lens (the pipeline skips those below the texture threshold).
 
 The numbers in the code are this script's output, rounded. Usage:
 ``python benchmarks/calibrate_dense.py [--cache DIR] [--stage sparse|dense|all|breakdown]``.
@@ -36,9 +37,9 @@ sys.path.insert(0, os.path.dirname(__file__))
 from _dense_common import (  # noqa: E402
     capture_for,
     edge_band,
+    every_lens_sparse,
     rel_error,
     solve_points,
-    untextured_dropped,
 )
 
 from plenodepth.dense.fusion import Evidence, evidence  # noqa: E402
@@ -136,14 +137,16 @@ def breakdown_capture(shot: Shot, where: Tally, oracles: Tally) -> None:
     classes["gross (error > 50 %)"] = ok & (err > 0.5)
     for name, sel in classes.items():
         where.add(name, err, signed, sel)
-    # Oracles: the same solver with parts of its input replaced by the truth.
+    # Oracles: the same solver with parts of its input replaced by the truth, at every lens's
+    # position (the network run on every lens, the untextured ones included).
     band = edge_band(gt)
-    pts = evidence(sparse)
+    every = every_lens_sparse(shot)
+    pts = evidence(every)
     truth = depth_at(gt, pts.xy).astype(np.float64)
     has = np.isfinite(truth) & (truth > 0)
-    row = np.flatnonzero(np.isfinite(sparse.z_m) & (sparse.z_m > 0))  # evidence rows
-    is_kept = sparse.kept[row]
-    is_textured = sparse.texture[row] >= float(sparse.info["texture_threshold"])
+    row = np.flatnonzero(np.isfinite(every.z_m) & (every.z_m > 0))  # evidence rows
+    is_kept = every.kept[row]
+    is_textured = every.texture[row] >= float(every.info["texture_threshold"])
 
     def with_truth(where_true: np.ndarray, keep: np.ndarray | None = None,
                    sigma: np.ndarray | None = None) -> Evidence:  # fmt: skip
@@ -154,8 +157,8 @@ def breakdown_capture(shot: Shot, where: Tally, oracles: Tally) -> None:
                         source=pts.source[sel])  # fmt: skip
 
     runs = {
-        "solver": sol.depth,
-        "textured lenses only": solve_points(shot, evidence(untextured_dropped(sparse))).depth,
+        "solver (the pipeline's: textured lenses)": sol.depth,
+        "network on every lens": solve_points(shot, pts).depth,
         "exact at every lens": solve_points(shot, with_truth(has)).depth,
         "exact at textured lenses only": solve_points(shot, with_truth(has, is_textured)).depth,
         "exact at kept lenses only": solve_points(shot, with_truth(has, is_kept)).depth,

@@ -12,8 +12,8 @@ JSON line: one block per set (``random``, ``rgbd``) and one for the timing, pool
 * ``current``: today's dense stage (guided prior + Theil-Sen, ``--dense align``);
 * ``solver`` / ``solver_fused``: the dense solver on the network's points / fused with the
   geometric points (``--dense solver [--dense-evidence fused]``);
-* ``solver_textured``: the solver with the network's points restricted to lenses whose texture
-  score passes the texture threshold (as if the network were not run on the others);
+* ``solver_every_lens``: the solver on the network run on every lens, the ones below the texture
+  threshold included (the pipeline skips those; ``solver_points`` counts both point sets);
 * per method ``mare``, ``delta1``, ``edge_mare`` (pixels within 8 px of an exact depth
   discontinuity of depth_gt), ``coverage`` (share of valid GT pixels with a depth);
 * ``uncertainty``: the solver's predicted expected error against the measured mean error per
@@ -40,17 +40,17 @@ sys.path.insert(0, os.path.dirname(__file__))
 from _dense_common import (  # noqa: E402
     capture_for,
     edge_band,
+    every_lens_sparse,
     nn_fill,
     rel_error,
     solve_points,
-    untextured_dropped,
 )
 
 from plenodepth.dense.fusion import evidence  # noqa: E402
 from plenodepth.metrics import depth_metrics  # noqa: E402
 from plenodepth.pipeline import Pipeline, PipelineConfig  # noqa: E402
 
-METHODS = ("nn_fill", "current", "solver", "solver_textured", "solver_fused")
+METHODS = ("nn_fill", "current", "solver", "solver_every_lens", "solver_fused")
 LIMITS = (0.05, 0.1, 0.15, 0.2, 0.3)
 
 
@@ -113,11 +113,12 @@ def evaluate_set(kind: str, seeds: list[int], args: argparse.Namespace) -> dict[
         sol = shot.solver("network", "sparse")
         pools["solver"].add(sol.depth, gt, band)
         pools["solver_fused"].add(shot.solver("network", "fused").depth, gt, band)
-        # The network run only on lenses that pass the texture threshold (the others NaN).
-        textured = evidence(untextured_dropped(sparse))
-        pools["solver_textured"].add(solve_points(shot, textured).depth, gt, band)
-        points_all += len(evidence(sparse))
-        points_textured += len(textured)
+        # The network run on every lens, the untextured ones included (what the pipeline did
+        # before it skipped them): the solver on those points, for comparison.
+        every = evidence(every_lens_sparse(shot))
+        pools["solver_every_lens"].add(solve_points(shot, every).depth, gt, band)
+        points_all += len(every)
+        points_textured += len(evidence(sparse))
         geo = shot.sparse("geometric").selected()
         geo_z.append(geo.z_m)
         geo_g.append(geo.gt_at(gt))
@@ -132,7 +133,7 @@ def evaluate_set(kind: str, seeds: list[int], args: argparse.Namespace) -> dict[
         "sparse_kept": {"mare": round(kept["mare"], 4), "delta1": round(kept["delta1"], 4),
                         "coverage": round(lens_kept / max(lens_total, 1), 4)},
         "edge_band_share": round(float(np.mean(band_share)), 4),
-        "solver_points": {"all": points_all, "textured": points_textured},
+        "solver_points": {"every_lens": points_all, "textured": points_textured},
     }  # fmt: skip
     geo_m = depth_metrics(np.concatenate(geo_z), np.concatenate(geo_g))
     out["geometric_kept"] = {"mare": round(geo_m["mare"], 4), "delta1": round(geo_m["delta1"], 4),
@@ -148,7 +149,7 @@ def evaluate_set(kind: str, seeds: list[int], args: argparse.Namespace) -> dict[
         "edge_solver_over_current": round(
             res["solver"]["edge_mare"] / res["current"]["edge_mare"], 3
         ),
-        "textured_over_all": round(res["solver_textured"]["mare"] / s, 3),
+        "every_lens_over_textured": round(res["solver_every_lens"]["mare"] / s, 3),
     }
     return out
 
