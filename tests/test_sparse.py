@@ -593,9 +593,12 @@ def test_train_cli_defaults_are_the_shipped_recipe(
     run = tmp_path / "run"
     assert cli.main(["train", str(tiny_dataset), "--out", str(run)]) == 0
     card = ModelCard.read(run)
-    # The from-scratch recipe is mdn-r5-like's (mdn-any fine-tuned it: see its card).
+    # The from-scratch recipe is the stage of mdn-r5-like that trained from scratch (later stages
+    # and mdn-any fine-tuned it: see their cards).
     shipped = ModelCard.read(shipped_model_path("mdn-r5-like"))
-    got, want = card.training_config, shipped.training_config
+    scratch = [s for s in shipped.training.get("previous_stages", []) if s.get("from_scratch")]
+    got = card.training_config
+    want = scratch[0]["config"] if scratch else shipped.training_config
     data_dependent = ("target_mean", "target_std")
     for key, value in want.items():
         if key == "model":
@@ -620,9 +623,14 @@ def test_model_card_reads_the_shipped_card_and_writes_it_back() -> None:
     assert card.to_dict() == raw  # nothing lost, nothing added
     assert card.model == ModelConfig.from_dict(raw["model"]) and card.rings == 1
     assert card.max_uncertainty == raw["max_uncertainty"] and card.name == "mdn-r5-like"
-    # Trained before the val split: its test split also chose the epoch and the threshold.
-    assert card.selected_on == "test" and card.val_metrics is None
-    assert card.uncertainty_table == raw["test_metrics"]["uncertainty_filter"]
+    # Its epoch and threshold were chosen on val; test was scored once.
+    assert card.selected_on == "val" and card.test_metrics is not None
+    assert card.uncertainty_table == raw["val_metrics"]["uncertainty_filter"]
+    # A card from before the val split (only test metrics): the test split chose both.
+    legacy = {k: v for k, v in raw.items() if k not in ("val_metrics", "selected_on")}
+    old = ModelCard.from_dict(legacy, "old.json")
+    assert old.selected_on == "test"
+    assert old.uncertainty_table == raw["test_metrics"]["uncertainty_filter"]
     assert card["training"]["config"] == card.training_config == raw["training"]["config"]
     assert dict(card) == raw and resolve_model("mdn-r5-like")[1] == card
     partial = ModelCard.coerce({"rings": 1, "texture_threshold": 0.0})
