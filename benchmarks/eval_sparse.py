@@ -56,7 +56,10 @@ def main() -> None:
     for i in range(args.captures):
         seed = args.seed + i
         cap = render_capture(Scene.random(seed, cam), cam, samples=args.samples, seed=seed)
-        methods = (("network", predict(cap, model)), ("geometric", geometric_sparse_depth(cap)))
+        # Every lens, the untextured ones too: the "every lens" rows score them (kept lenses are
+        # the same either way).
+        methods = (("network", predict(cap, model, textured_only=False)),
+                   ("geometric", geometric_sparse_depth(cap)))
         for name, sparse in methods:
             g = sparse.gt_at(cap.depth_gt)
             d = pooled.setdefault(name, {"z": [], "g": [], "k": [], "u": [], "t": [], "c": []})

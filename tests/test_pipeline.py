@@ -261,7 +261,7 @@ def test_predict_evaluate_and_the_pipeline_give_identical_numbers(
     untextured = direct.sparse.texture < direct.sparse.info["texture_threshold"]
     assert untextured.any() and np.isnan(direct.sparse.z_m[untextured]).all()
     net, card = shared.model("main", cap)
-    every = sparse_from_batch(net, card, ctx.stacks(net.config.rings))
+    every = sparse_from_batch(net, card, ctx.stacks(net.config.rings), textured_only=False)
     assert np.isfinite(every.z_m[untextured]).all()
     np.testing.assert_array_equal(every.kept, direct.sparse.kept)
     np.testing.assert_array_equal(every.z_m[~untextured], direct.sparse.z_m[~untextured])

@@ -355,9 +355,9 @@ def test_laplace_training_filters_by_predicted_uncertainty(
     z_u8, _ = predict_stacks_with_uncertainty(net, u8, gather_on_device=True)
     np.testing.assert_array_equal(z_u8, predict_stacks_with_uncertainty(net, u8.stacks)[0])
     thr = float(np.quantile(batch.texture, 0.4))
-    full = sparse_from_batch(net, card, batch, texture_threshold=thr, max_uncertainty=np.inf)
-    some = sparse_from_batch(net, card, batch, texture_threshold=thr, max_uncertainty=np.inf,
-                             textured_only=True)  # fmt: skip
+    full = sparse_from_batch(net, card, batch, texture_threshold=thr, max_uncertainty=np.inf,
+                             textured_only=False)  # fmt: skip
+    some = sparse_from_batch(net, card, batch, texture_threshold=thr, max_uncertainty=np.inf)
     textured = batch.texture >= thr
     assert 0 < textured.sum() < len(batch)
     np.testing.assert_array_equal(some.kept, full.kept)

@@ -382,14 +382,10 @@ class Shot:
                              self.capture.grid)  # fmt: skip
             batch = self.stacks(net.config.rings)
             c = self.pipeline.config
-            # The network skips the lenses below the texture threshold (a third of the stacks
-            # of a full r5-like shot): without parallax to read its depth there is a guess, the
-            # filters drop it, and the dense solver is as accurate without it (docs/results,
-            # dense: held-out random scenes 20.66 -> 19.08 % MARE, RGB-D 9.18 -> 9.19 %).
+            # Only the textured lenses go through the network (sparse_from_batch's default).
             return sparse_from_batch(
                 net, card, batch, c.texture_threshold, self.pipeline.device,
                 max_uncertainty=c.max_uncertainty, camera=self.capture.camera,
-                textured_only=True,
             )  # fmt: skip
 
         return self.stage(f"network:{key}", run)

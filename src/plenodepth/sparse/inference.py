@@ -264,6 +264,12 @@ DEFAULT_MAX_UNCERTAINTY = 0.10
 MIN_KEPT_LENSES = 16
 
 
+def _scatter(values: np.ndarray, rows: np.ndarray, n: int) -> np.ndarray:
+    out = np.full(n, np.nan, dtype=np.float32)
+    out[rows] = values
+    return out
+
+
 def sparse_from_batch(
     net: MicrolensDepthNet,
     card: ModelCard | Mapping[str, Any],
@@ -273,7 +279,7 @@ def sparse_from_batch(
     batch_size: int | None = None,
     max_uncertainty: float | None = None,
     camera: Camera | None = None,
-    textured_only: bool = False,
+    textured_only: bool = True,
 ) -> SparseDepth:
     """Run the network on a capture's stacks; ``camera`` turns a camera-independent network's
     apparent virtual depth into metres (:mod:`plenodepth.sparse.target`).
@@ -282,8 +288,11 @@ def sparse_from_batch(
     also ``uncertainty <= max_uncertainty`` (default: the model card's, else
     :data:`DEFAULT_MAX_UNCERTAINTY`; ``inf`` turns it off). Should that leave fewer than
     :data:`MIN_KEPT_LENSES`, the most certain textured lenses are kept instead, with a warning.
-    ``textured_only`` runs the network only on the lenses that pass the texture filter (the
-    others could never be kept); their depth and uncertainty are NaN.
+    ``textured_only`` (default) runs the network only on the lenses that pass the texture filter,
+    about a third fewer stacks on a full r5-like shot: without parallax to read, the depth of the
+    others is a guess that no filter keeps, and the dense solver is as accurate without it
+    (docs/results, dense: held-out random scenes 20.66 -> 19.08 % MARE, RGB-D 9.18 -> 9.19 %).
+    Their depth and uncertainty are NaN; ``False`` runs every lens (evaluations of all lenses).
     """
     from ..stacks import DEFAULT_TEXTURE_THRESHOLD
 
@@ -295,15 +304,11 @@ def sparse_from_batch(
         thr = DEFAULT_TEXTURE_THRESHOLD
     texture = np.asarray(batch.texture, dtype=np.float32)
     textured = texture >= thr
-    if textured_only:
-        rows = np.flatnonzero(textured)
-        raw = np.full(len(batch), np.nan, dtype=np.float32)
-        unc = np.full(len(batch), np.nan, dtype=np.float32) if net.config.uncertainty else None
-        raw[rows], u = predict_stacks_with_uncertainty(net, batch, batch_size, device, rows)
-        if unc is not None and u is not None:
-            unc[rows] = u
-    else:
-        raw, unc = predict_stacks_with_uncertainty(net, batch, batch_size, device)
+    rows = np.flatnonzero(textured) if textured_only else None
+    raw, unc = predict_stacks_with_uncertainty(net, batch, batch_size, device, rows)
+    if rows is not None:  # back to one value per stack, NaN where the network did not run
+        raw = _scatter(raw, rows, len(batch))
+        unc = None if unc is None else _scatter(unc, rows, len(batch))
     # The filter reads the network's own uncertainty (relative, in its target quantity: what the
     # card's max_uncertainty was calibrated on); SparseDepth carries the metric one.
     z, unc_m = target_to_metres(raw, unc, camera, net.config.target)
@@ -349,12 +354,14 @@ def predict(
     device: str = "cpu",
     batch_size: int | None = None,
     max_uncertainty: float | None = None,
+    textured_only: bool = True,
 ) -> SparseDepth:
     """Sparse metric depth of every complete flower stack in ``capture``.
 
     ``kept`` marks the points that pass the texture filter (``texture >= texture_threshold``;
     the default comes from the model card, else ``plenodepth.stacks.DEFAULT_TEXTURE_THRESHOLD``)
     and, when the network predicts its uncertainty, ``uncertainty <= max_uncertainty``.
+    ``textured_only`` as for :func:`sparse_from_batch`.
     """
     from ..stacks import capture_stacks
 
@@ -363,5 +370,6 @@ def predict(
     check_compatible(card, capture.camera, net.config.rings, where, capture.grid)
     batch = capture_stacks(capture, rings=net.config.rings, size=net.config.size)
     return sparse_from_batch(
-        net, card, batch, texture_threshold, device, batch_size, max_uncertainty, capture.camera
+        net, card, batch, texture_threshold, device, batch_size, max_uncertainty, capture.camera,
+        textured_only,
     )

@@ -588,7 +588,7 @@ class StackBatch:
 def to_uint8(x: NDArray[Any]) -> NDArray[np.uint8]:
     """Float in [0, 1] -> uint8 (round half up, clipped): the on-disk stack format.
 
-    Works in chunks along the first axis so a full capture's float stacks (~360 MB) never need
+    Works in chunks along the first axis so a full capture's float crops or stacks never need
     a float temporary of the same size.
     """
     out = np.empty(x.shape, dtype=np.uint8)
