@@ -20,9 +20,10 @@ lens types at v 1.9 / 2.9 / 4.6 in a shuffled order), never drawn in training. A
 the model's envelope (or a metric model's camera) is reported as refused, with the reason.
 
 ``python benchmarks/eval_cameras.py [--model M] [--captures 4] [--size 768] [--samples 16]
-[--cameras r5-like,unseen] [--cache DIR] [--seed 93000]`` (``--cache``: keep the rendered captures
-there and reuse them on the next run; ``--seed``: another seed base for a set to choose settings
-on, so that the held-out set stays held out).
+[--cameras r5-like,unseen] [--cache DIR] [--seed 93000] [--mirror-tta]`` (``--cache``: keep the
+rendered captures there and reuse them on the next run; ``--seed``: another seed base for a set to
+choose settings on, so that the held-out set stays held out; ``--mirror-tta``: mirror test-time
+augmentation).
 """
 
 from __future__ import annotations
@@ -106,6 +107,7 @@ def evaluate_camera(
         "camera": name, "pitch_px": round(calib.grid.pitch_px, 3), "f_number": cam.f_number,
         "captures": args.captures, "seeds": [seed, seed + args.captures - 1],
         "crop_px": list(cam.sensor_px), "model": args.model or "shipped",
+        "mirror_tta": bool(args.mirror_tta),
     }  # fmt: skip
     z, g, kept, textured = [], [], [], []
     t0 = time.perf_counter()
@@ -151,11 +153,14 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=SEED,
                     help=f"first seed of the first camera (default {SEED}, the held-out set; "
                     "choose settings on another, e.g. 97000)")  # fmt: skip
+    ap.add_argument("--mirror-tta", action="store_true",
+                    help="mirror test-time augmentation (plenodepth predict --mirror-tta)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(args.cache) if args.cache else Path(tmp)
         textures = unseen_textures(Path(tmp) / "unseen_textures")
-        pipe = Pipeline(PipelineConfig(model=args.model, device="cpu"))
+        pipe = Pipeline(PipelineConfig(model=args.model, device="cpu",
+                                       mirror_tta=args.mirror_tta))  # fmt: skip
         for k, name in enumerate(CAMERAS):
             if name in args.cameras.split(","):
                 print(json.dumps(evaluate_camera(name, k, args, root, textures, pipe)), flush=True)

@@ -60,6 +60,9 @@ class PipelineConfig:
     texture_threshold: float | None = None
     # Relative-uncertainty limit for networks that predict it (None: the model card's default).
     max_uncertainty: float | None = None
+    #: Also predict each flower stack's exact lattice mirror and combine the two looks
+    #: (:mod:`plenodepth.sparse.mirror`): more accurate kept lenses, twice the network time.
+    mirror_tta: bool = False
     prior: str = "auto"
     prior_model: str | None = None
     prior_input_size: int = 518
@@ -375,6 +378,7 @@ class Shot:
         """The network's sparse depth with model ``key`` (texture and uncertainty filters as
         configured)."""
         from .sparse.inference import check_compatible, sparse_from_batch
+        from .sparse.mirror import mirror_for_tta
 
         def run() -> SparseDepth:
             net, card = self.pipeline.model(key, self.capture)
@@ -382,10 +386,14 @@ class Shot:
                              self.capture.grid)  # fmt: skip
             batch = self.stacks(net.config.rings)
             c = self.pipeline.config
+            mirror = None
+            if c.mirror_tta:
+                with _noting(self.pipeline.notes):
+                    mirror = mirror_for_tta(self.capture.grid, net.config.rings)
             # Only the textured lenses go through the network (sparse_from_batch's default).
             return sparse_from_batch(
                 net, card, batch, c.texture_threshold, self.pipeline.device,
-                max_uncertainty=c.max_uncertainty, camera=self.capture.camera,
+                max_uncertainty=c.max_uncertainty, camera=self.capture.camera, mirror=mirror,
             )  # fmt: skip
 
         return self.stage(f"network:{key}", run)

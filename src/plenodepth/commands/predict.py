@@ -47,6 +47,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-uncertainty", type=T.threshold_or_inf, default=None,
                         help="drop lenses whose predicted relative depth error exceeds this "
                              "(if the net predicts it; default: the card's; inf: off)")  # fmt: skip
+    parser.add_argument("--mirror-tta", action="store_true",
+                        help="also predict each lens's exact lattice mirror and combine the two "
+                             "looks: fewer kept-lens errors, twice the network time "
+                             "(axis-aligned lattices only)")  # fmt: skip
     parser.add_argument("--prior", default="auto",
                         choices=("auto", "depth-anything", "guided", "onnx"),
                         help="relative depth prior; auto falls back to guided offline; onnx "
@@ -125,7 +129,8 @@ def run(args: argparse.Namespace) -> int:
     capture = load_input(args)
     config = PipelineConfig(
         sparse=args.sparse, model=args.model, texture_threshold=args.texture_threshold,
-        max_uncertainty=args.max_uncertainty, prior=args.prior, prior_model=args.prior_model,
+        max_uncertainty=args.max_uncertainty, mirror_tta=args.mirror_tta, prior=args.prior,
+        prior_model=args.prior_model,
         prior_input_size=args.prior_input_size, prior_output=args.prior_output,
         align=args.align, device=args.device, dense=args.dense,
         dense_evidence=args.dense_evidence,

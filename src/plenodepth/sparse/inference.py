@@ -21,6 +21,7 @@ from ..sparse_depth import SparseDepth
 from ..stacks.dataset import unit_float
 from .card import ModelCard
 from .checkpoint import load_model
+from .mirror import Mirror, combine_mirrored, mirror_for_tta, mirror_stacks
 from .model import MicrolensDepthNet
 from .target import require_optics, target_to_metres
 
@@ -189,6 +190,7 @@ def predict_stacks_with_uncertainty(
     device: str = "cpu",
     rows: np.ndarray | None = None,
     gather_on_device: bool | None = None,
+    mirror: Mirror | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Centre-lens depth [m] and relative uncertainty (None for a model without that channel,
     see :meth:`MicrolensDepthNet.relative_uncertainty`) of ``(N, C, S, S)`` stacks, in batches
@@ -198,7 +200,9 @@ def predict_stacks_with_uncertainty(
     one batch at a time: on the CPU into one reused numpy buffer, on an accelerator (or with
     ``gather_on_device``) by torch indexing of the lens crops uploaded once (a seventh of the
     bytes of the assembled stacks). ``rows`` (indices) restricts the prediction to those stacks,
-    and the results are ``(len(rows),)``.
+    and the results are ``(len(rows),)``. ``mirror`` (the lattice's
+    :meth:`~plenodepth.grid.MicrolensGrid.stack_mirror`) also runs each stack's exact mirror and
+    combines the two looks (:func:`plenodepth.sparse.mirror.combine_mirrored`).
     """
     from ..stacks.crops import StackBatch
 
@@ -231,7 +235,7 @@ def predict_stacks_with_uncertainty(
         def fetch(s: int, e: int) -> torch.Tensor:
             return torch.from_numpy(unit_float(batch.gather(index_np[s:e], out=buffer))).to(dev)
 
-    return _predict(model, n, fetch, batch_size)
+    return _predict(model, n, fetch, batch_size, mirror)
 
 
 @torch.inference_mode()
@@ -240,14 +244,20 @@ def _predict(
     n: int,
     fetch: Callable[[int, int], torch.Tensor],
     batch_size: int,
+    mirror: Mirror | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
-    """The network over stacks ``fetch(start, end)`` (tensors on the model's device)."""
+    """The network over stacks ``fetch(start, end)`` (tensors on the model's device), and over
+    their mirrors when ``mirror`` is given."""
     model.eval()
     z = np.empty(n, dtype=np.float32)
     unc = np.empty(n, dtype=np.float32) if model.config.uncertainty else None
     for s in range(0, n, batch_size):
         e = min(n, s + batch_size)
-        depth, u = model.centre_prediction(fetch(s, e))
+        x = fetch(s, e)
+        depth, u = model.centre_prediction(x)
+        if mirror is not None:
+            look = model.centre_prediction(mirror_stacks(x, mirror))
+            depth, u = combine_mirrored(depth, u, *look)
         # Copied out before the next fetch overwrites a reused input buffer.
         z[s:e] = depth.float().cpu().numpy()
         if unc is not None and u is not None:
@@ -280,6 +290,7 @@ def sparse_from_batch(
     max_uncertainty: float | None = None,
     camera: Camera | None = None,
     textured_only: bool = True,
+    mirror: Mirror | None = None,
 ) -> SparseDepth:
     """Run the network on a capture's stacks; ``camera`` turns a camera-independent network's
     apparent virtual depth into metres (:mod:`plenodepth.sparse.target`).
@@ -293,6 +304,8 @@ def sparse_from_batch(
     others is a guess that no filter keeps, and the dense solver is as accurate without it
     (docs/results, dense: held-out random scenes 20.66 -> 19.08 % MARE, RGB-D 9.18 -> 9.19 %).
     Their depth and uncertainty are NaN; ``False`` runs every lens (evaluations of all lenses).
+    ``mirror``: mirror test-time augmentation with the lattice's stack mirror (twice the
+    network time; see :mod:`plenodepth.sparse.mirror`).
     """
     from ..stacks import DEFAULT_TEXTURE_THRESHOLD
 
@@ -305,7 +318,8 @@ def sparse_from_batch(
     texture = np.asarray(batch.texture, dtype=np.float32)
     textured = texture >= thr
     rows = np.flatnonzero(textured) if textured_only else None
-    raw, unc = predict_stacks_with_uncertainty(net, batch, batch_size, device, rows)
+    raw, unc = predict_stacks_with_uncertainty(net, batch, batch_size, device, rows,
+                                               mirror=mirror)  # fmt: skip
     if rows is not None:  # back to one value per stack, NaN where the network did not run
         raw = _scatter(raw, rows, len(batch))
         unc = None if unc is None else _scatter(unc, rows, len(batch))
@@ -340,6 +354,8 @@ def sparse_from_batch(
         score = (1.0 / (1.0 + unc)).astype(np.float32)
     if net.config.target != "metric":
         info["target"] = net.config.target
+    if mirror is not None:
+        info["mirror_tta"] = True
     return SparseDepth(
         xy=np.asarray(batch.centres, dtype=np.float64), z_m=z, texture=texture, kept=kept,
         lens_index=np.asarray(batch.lens_index), score=score, method="network", info=info,
@@ -355,13 +371,15 @@ def predict(
     batch_size: int | None = None,
     max_uncertainty: float | None = None,
     textured_only: bool = True,
+    mirror_tta: bool = False,
 ) -> SparseDepth:
     """Sparse metric depth of every complete flower stack in ``capture``.
 
     ``kept`` marks the points that pass the texture filter (``texture >= texture_threshold``;
     the default comes from the model card, else ``plenodepth.stacks.DEFAULT_TEXTURE_THRESHOLD``)
     and, when the network predicts its uncertainty, ``uncertainty <= max_uncertainty``.
-    ``textured_only`` as for :func:`sparse_from_batch`.
+    ``textured_only`` as for :func:`sparse_from_batch`; ``mirror_tta`` also predicts each
+    stack's exact lattice mirror and combines the two (:mod:`plenodepth.sparse.mirror`).
     """
     from ..stacks import capture_stacks
 
@@ -369,7 +387,8 @@ def predict(
     where = str(capture.path) if capture.path is not None else "capture"
     check_compatible(card, capture.camera, net.config.rings, where, capture.grid)
     batch = capture_stacks(capture, rings=net.config.rings, size=net.config.size)
+    mirror = mirror_for_tta(capture.grid, net.config.rings) if mirror_tta else None
     return sparse_from_batch(
         net, card, batch, texture_threshold, device, batch_size, max_uncertainty, capture.camera,
-        textured_only,
+        textured_only, mirror,
     )

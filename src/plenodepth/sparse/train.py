@@ -58,6 +58,7 @@ from .card import MAX_UNCERTAINTY_RULE, ModelCard
 from .checkpoint import load_checkpoint, load_model, save_checkpoint, save_model
 from .inference import predict_stacks_with_uncertainty
 from .losses import UNCERTAINTY_LOSSES, LossName, laplace_nll, masked_loss
+from .mirror import mirror_stacks
 from .model import (
     MicrolensDepthNet,
     ModelConfig,
@@ -854,13 +855,10 @@ def _mirror(
     gen: torch.Generator,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Mirror a random half of the batch: flip every crop and reorder the members."""
-    axis, source = mirror
-    dim = -2 if axis == 0 else -1
+    dim = -2 if mirror[0] == 0 else -1
     sel = (torch.rand(x.shape[0], generator=gen) < 0.5).to(x.device)
-    n, c, s, _ = x.shape
-    xm = x.view(n, c // 3, 3, s, s)[:, torch.as_tensor(source)].flip(dim).reshape(n, c, s, s)
     pick = sel[:, None, None, None]
-    flipped = (torch.where(pick, xm, x), torch.where(pick, y.flip(dim), y))
+    flipped = (torch.where(pick, mirror_stacks(x, mirror), x), torch.where(pick, y.flip(dim), y))
     return (*flipped, torch.where(pick, m.flip(dim), m))
 
 
