@@ -220,7 +220,8 @@ def test_config_checks() -> None:
     with pytest.raises(PlenodepthError, match="at least 2"):
         AdaptConfig(captures=1)
     cfg = AdaptConfig()
-    assert cfg.n_planes == 16 and cfg.crop(Camera.preset("r12-a")) == (512, 512)
+    assert cfg.n_planes == cfg.captures // 4 == 32
+    assert cfg.crop(Camera.preset("r12-a")) == (512, 512)
     with pytest.raises(PlenodepthError, match="larger than the camera's sensor"):
         AdaptConfig(size=(9000, 9000)).crop(Camera.preset("r12-a"))
 

@@ -89,10 +89,11 @@ class AdaptConfig:
     """Options of :func:`adapt` (the flags of ``plenodepth adapt``)."""
 
     #: Training captures (train + val) of the camera, and held-back captures to score on.
-    #: 64 (about 22k training stacks at the default crop) took 16 min on 2 busy cores and
-    #: scored better than 24 (6 min) on the same held-back r12-a captures (virtual-depth error
-    #: 5.5 % at 54 % coverage, against 6.5 % at 48 %).
-    captures: int = 64
+    #: 128 (about 43k training stacks at the default crop) took 12.4 min on 2 busy cores from
+    #: mdn-any and beat 64 (6.7 min) at every coverage on eval_cameras' held-out r12-a captures
+    #: (virtual-depth error at 50 / 63 % of the lenses: 3.71 / 4.84 % against 4.11 / 4.97 %);
+    #: with 64 the fine-tune over-fits after 6 epochs (train loss still falling, val flat).
+    captures: int = 128
     held_back: int = 6
     #: Share of the training captures in the planes layout (textured planes over the range).
     planes_fraction: float = 0.25

@@ -34,13 +34,13 @@ captures, the stack set and the last training checkpoint are kept; the options m
 same); --force starts over. Use the result with `plenodepth predict CAPTURE --model
 MODEL_DIR/model.safetensors`.
 
-The defaults take about 16 minutes on 2 busy CPU cores (5 rendering, 11 training); with
---captures 24 about 6, a little less accurate.
+The defaults take about 12 minutes on 2 busy CPU cores (3 rendering, 9 training); with
+--captures 64 about 7, a little less accurate.
 
 examples:
   plenodepth adapt --camera calibration.json --out models/my-camera
   plenodepth adapt --camera calibration.json --out models/my-camera --resume
-  plenodepth adapt --camera calibration.json --out m --captures 24 --epochs 6   # quicker
+  plenodepth adapt --camera calibration.json --out m --captures 64 --epochs 6   # quicker
 """
 
 
