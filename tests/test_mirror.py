@@ -69,8 +69,10 @@ def test_mirror_tta_prediction_matches_a_numpy_reimplementation() -> None:
 
     cam = Camera.preset("r5-like").with_sensor(160, 160)
     cap = render_capture(Scene.slanted_plane(0.8, tilt_x_deg=20.0), cam, samples=2, seed=4)
-    plain = predict(cap, textured_only=False, max_uncertainty=np.inf)
-    tta = predict(cap, textured_only=False, max_uncertainty=np.inf, mirror_tta=True)
+    # The network's own readings: no neighbour consensus.
+    plain = predict(cap, textured_only=False, max_uncertainty=np.inf, consensus=False)
+    tta = predict(cap, textured_only=False, max_uncertainty=np.inf, mirror_tta=True,
+                  consensus=False)  # fmt: skip
     assert tta.info["mirror_tta"] and "mirror_tta" not in plain.info
     net, _ = resolve_model(None, camera=cap.camera, grid=cap.grid)
     batch = capture_stacks(cap, rings=net.config.rings, size=net.config.size)
@@ -91,7 +93,7 @@ def test_mirror_tta_prediction_matches_a_numpy_reimplementation() -> None:
     # The pipeline's network stage (plenodepth predict --mirror-tta) is the same computation.
     from plenodepth.pipeline import Pipeline, PipelineConfig
 
-    staged = Pipeline(PipelineConfig(mirror_tta=True, device="cpu")).shot(cap).network()
+    staged = Pipeline(PipelineConfig(mirror_tta=True, device="cpu")).shot(cap).lens_readings()
     textured = np.isfinite(staged.z_m)
     assert staged.info["mirror_tta"] and textured.any()
     np.testing.assert_allclose(staged.z_m[textured], tta.z_m[textured], rtol=1e-6)

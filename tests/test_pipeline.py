@@ -264,7 +264,14 @@ def test_predict_evaluate_and_the_pipeline_give_identical_numbers(
     every = sparse_from_batch(net, card, ctx.stacks(net.config.rings), textured_only=False)
     assert np.isfinite(every.z_m[untextured]).all()
     np.testing.assert_array_equal(every.kept, direct.sparse.kept)
-    np.testing.assert_array_equal(every.z_m[~untextured], direct.sparse.z_m[~untextured])
+    readings = Pipeline(PipelineConfig(prior="guided", device="cpu")).shot(cap).lens_readings()
+    np.testing.assert_array_equal(every.z_m[~untextured], readings.z_m[~untextured])
+    # The pipeline's sparse depth is those readings after the neighbour consensus.
+    from plenodepth.sparse.consensus import neighbour_consensus
+
+    pooled = neighbour_consensus(readings, cap.grid)
+    np.testing.assert_array_equal(direct.sparse.z_m, pooled.z_m)
+    assert direct.sparse.info["consensus"] == {"radius": 2, "agreement": 3.0, "iterations": 2}
     expect = np.where(direct.sparse.kept, direct.sparse.z_m, np.nan)
     np.testing.assert_array_equal(network.depth, expect)
     # The command line writes the same map.

@@ -63,6 +63,9 @@ class PipelineConfig:
     #: Also predict each flower stack's exact lattice mirror and combine the two looks
     #: (:mod:`plenodepth.sparse.mirror`): more accurate kept lenses, twice the network time.
     mirror_tta: bool = False
+    #: Pool each lens's depth with its agreeing neighbours (:mod:`plenodepth.sparse.consensus`;
+    #: networks that predict their uncertainty only).
+    consensus: bool = True
     prior: str = "auto"
     prior_model: str | None = None
     prior_input_size: int = 518
@@ -374,9 +377,9 @@ class Shot:
 
         return self.stage(f"stacks:r{rings}", run)
 
-    def network(self, key: str = "main") -> SparseDepth:
-        """The network's sparse depth with model ``key`` (texture and uncertainty filters as
-        configured)."""
+    def lens_readings(self, key: str = "main") -> SparseDepth:
+        """Each lens's own network reading with model ``key`` (texture and uncertainty filters
+        as configured), before the neighbour consensus: the dense solver's evidence."""
         from .sparse.inference import check_compatible, sparse_from_batch
         from .sparse.mirror import mirror_for_tta
 
@@ -398,6 +401,18 @@ class Shot:
 
         return self.stage(f"network:{key}", run)
 
+    def network(self, key: str = "main") -> SparseDepth:
+        """The network's sparse depth with model ``key``: the lens readings pooled with their
+        agreeing neighbours (:mod:`plenodepth.sparse.consensus`) unless the configuration turns
+        that off."""
+        readings = self.lens_readings(key)
+        if not self.pipeline.config.consensus:
+            return readings
+        from .sparse.consensus import neighbour_consensus
+
+        return self.stage(f"consensus:{key}",
+                          lambda: neighbour_consensus(readings, self.capture.grid))  # fmt: skip
+
     def geometric(self) -> SparseDepth:
         """The classical matching baseline's sparse depth."""
         from .geometric import geometric_sparse_depth
@@ -408,13 +423,15 @@ class Shot:
 
     def sparse(self, source: str = "network") -> SparseDepth:
         """Sparse depth of a source: ``network``, ``network-KEY`` or ``geometric``."""
-        if source == "geometric":
-            return self.geometric()
-        if source == "network":
-            return self.network("main")
-        if source.startswith("network-"):
-            return self.network(source.removeprefix("network-"))
-        raise PlenodepthError(f"unknown sparse source {source!r}")
+        key = _network_key(source)
+        return self.geometric() if key is None else self.network(key)
+
+    def readings(self, source: str = "network") -> SparseDepth:
+        """Per-lens evidence of a source for the dense solver: a network's lens readings before
+        the neighbour consensus (the solver pools over the image itself, edge-aware; pooled
+        evidence measured 0.1-0.4 points of MARE worse there), the geometric matcher's depths."""
+        key = _network_key(source)
+        return self.geometric() if key is None else self.lens_readings(key)
 
     def natural(self, source: str = "network") -> NDArray[np.uint8]:
         """Total-focus image, patch sizes from the source's sparse virtual depths."""
@@ -454,6 +471,18 @@ class Shot:
                           lambda: solver_stage(self, source, evidence))  # fmt: skip
 
 
+def _network_key(source: str) -> str | None:
+    """Model key of a sparse source (``network``: ``main``; ``network-KEY``), None for
+    ``geometric``."""
+    if source == "geometric":
+        return None
+    if source == "network":
+        return "main"
+    if source.startswith("network-"):
+        return source.removeprefix("network-")
+    raise PlenodepthError(f"unknown sparse source {source!r}")
+
+
 def uses_prior(pipeline: Pipeline) -> bool:
     """Whether the dense solver reads the prior: only a monocular model (the guided prior is
     built from the very points the solver densifies, so it adds nothing to them)."""
@@ -466,11 +495,11 @@ def solver_stage(shot: Shot, source: str, evidence: str) -> Any:
     from .dense.fusion import fuse
     from .dense.solver import densify
 
-    sparse = shot.sparse(source)
+    sparse = shot.readings(source)
     _require_sparse_points(sparse)
     pts = points_of(sparse)
     if evidence == "fused":
-        other = shot.sparse("network" if source == "geometric" else "geometric")
+        other = shot.readings("network" if source == "geometric" else "geometric")
         pts = fuse(pts, points_of(other))
     prior = shot.prior(source) if uses_prior(shot.pipeline) else None
     solution = densify(

@@ -21,6 +21,7 @@ from ..sparse_depth import SparseDepth
 from ..stacks.dataset import unit_float
 from .card import ModelCard
 from .checkpoint import load_model
+from .consensus import neighbour_consensus
 from .mirror import Mirror, combine_mirrored, mirror_for_tta, mirror_stacks
 from .model import MicrolensDepthNet
 from .target import require_optics, target_to_metres
@@ -372,6 +373,7 @@ def predict(
     max_uncertainty: float | None = None,
     textured_only: bool = True,
     mirror_tta: bool = False,
+    consensus: bool = True,
 ) -> SparseDepth:
     """Sparse metric depth of every complete flower stack in ``capture``.
 
@@ -379,7 +381,9 @@ def predict(
     the default comes from the model card, else ``plenodepth.stacks.DEFAULT_TEXTURE_THRESHOLD``)
     and, when the network predicts its uncertainty, ``uncertainty <= max_uncertainty``.
     ``textured_only`` as for :func:`sparse_from_batch`; ``mirror_tta`` also predicts each
-    stack's exact lattice mirror and combines the two (:mod:`plenodepth.sparse.mirror`).
+    stack's exact lattice mirror and combines the two (:mod:`plenodepth.sparse.mirror`);
+    ``consensus`` pools each lens's depth with its agreeing neighbours
+    (:mod:`plenodepth.sparse.consensus`), as the pipeline's network stage does.
     """
     from ..stacks import capture_stacks
 
@@ -388,7 +392,8 @@ def predict(
     check_compatible(card, capture.camera, net.config.rings, where, capture.grid)
     batch = capture_stacks(capture, rings=net.config.rings, size=net.config.size)
     mirror = mirror_for_tta(capture.grid, net.config.rings) if mirror_tta else None
-    return sparse_from_batch(
+    sparse = sparse_from_batch(
         net, card, batch, texture_threshold, device, batch_size, max_uncertainty, capture.camera,
         textured_only, mirror,
     )
+    return neighbour_consensus(sparse, capture.grid) if consensus else sparse
