@@ -113,3 +113,37 @@ def test_config_checks() -> None:
         ConsensusConfig(radius=0)
     with pytest.raises(ValueError, match="agreement"):
         ConsensusConfig(agreement=0.0)
+
+
+def test_a_camera_independent_networks_readings_are_pooled_in_virtual_depth() -> None:
+    from dataclasses import replace
+
+    from plenodepth.optics import Camera
+
+    cam = Camera.preset("r12-a")
+    grid = _grid()
+    near = grid.centres[:, 0] < 240.0
+    # Two surfaces 19 % apart in virtual depth and 1.5 % apart in metres on this camera.
+    v = np.where(near, 2.1, 2.5)
+    z = cam.object_distance(v)
+    assert abs(z[near][0] / z[~near][0] - 1.0) < 0.016
+    q = cam.apparent_virtual_depth(z)
+    rng = np.random.default_rng(2)
+    q_noisy = q * np.exp(rng.normal(0.0, 0.02, len(q)))
+    z_noisy = cam.object_distance_from_apparent(q_noisy)
+    # The network's 2 % in q is a far smaller relative error in metres (its metric uncertainty).
+    sigma_m = 0.02 * cam.depth_sensitivity_to_apparent(q_noisy)
+    readings = replace(_sparse(grid, z_noisy, sigma_m), info={"target": "apparent"})
+    pooled = neighbour_consensus(readings, grid, camera=cam)
+    v_err = np.abs(cam.virtual_depth(pooled.z_m) - v) / v
+    assert v_err.max() < 0.04  # each lens stays on its own surface
+    inner = _interior(grid, 2)
+    before = np.abs(cam.virtual_depth(z_noisy) - v) / v
+    assert v_err[inner].mean() < 0.4 * before[inner].mean()
+    # Pooled in metres with the metric uncertainty (0.16 % here, floored at MIN_SIGMA), the two
+    # surfaces would mix at the step.
+    metric = neighbour_consensus(replace(readings, info={}), grid)
+    metric_err = np.abs(cam.virtual_depth(metric.z_m) - v) / v
+    assert metric_err.max() > 0.06 and metric_err[inner].mean() > 2.0 * v_err[inner].mean()
+    with pytest.raises(ValueError, match="needs the camera"):
+        neighbour_consensus(readings, grid)

@@ -269,7 +269,7 @@ def test_predict_evaluate_and_the_pipeline_give_identical_numbers(
     # The pipeline's sparse depth is those readings after the neighbour consensus.
     from plenodepth.sparse.consensus import neighbour_consensus
 
-    pooled = neighbour_consensus(readings, cap.grid)
+    pooled = neighbour_consensus(readings, cap.grid, camera=cap.camera)
     np.testing.assert_array_equal(direct.sparse.z_m, pooled.z_m)
     assert direct.sparse.info["consensus"] == {"radius": 2, "agreement": 3.0, "iterations": 2}
     expect = np.where(direct.sparse.kept, direct.sparse.z_m, np.nan)

@@ -410,8 +410,10 @@ class Shot:
             return readings
         from .sparse.consensus import neighbour_consensus
 
-        return self.stage(f"consensus:{key}",
-                          lambda: neighbour_consensus(readings, self.capture.grid))  # fmt: skip
+        return self.stage(
+            f"consensus:{key}",
+            lambda: neighbour_consensus(readings, self.capture.grid, camera=self.capture.camera),
+        )
 
     def geometric(self) -> SparseDepth:
         """The classical matching baseline's sparse depth."""

@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..grid import MicrolensGrid
+from ..optics import Camera
 from ..sparse_depth import SparseDepth
 
 #: Floor of a lens's relative uncertainty in the weights (a network can claim 0.1 %).
@@ -72,19 +73,37 @@ def hex_disc_offsets(radius: int) -> NDArray[np.int64]:
 
 
 def neighbour_consensus(
-    sparse: SparseDepth, grid: MicrolensGrid, config: ConsensusConfig | None = None
+    sparse: SparseDepth,
+    grid: MicrolensGrid,
+    config: ConsensusConfig | None = None,
+    camera: Camera | None = None,
 ) -> SparseDepth:
     """``sparse`` with each depth pooled over its agreeing neighbours (see the module notes).
 
     Needs a per-lens ``uncertainty``; a sparse depth without one (the geometric matcher) is
     returned as it is. Lenses without a depth stay NaN and lend nothing to their neighbours.
+    The readings of a camera-independent network (``info["target"] == "apparent"``) are pooled
+    in its own quantity, the apparent virtual depth ``q``, with its own uncertainty, which needs
+    the capture's ``camera``. In metres they would mix surfaces that the network tells apart: on
+    a camera with a short working range (r12-a: 0.353-0.376 m), ``v`` 2.1 and 4 are 7 % apart
+    in metres, while the network's 2 % in ``q`` is 0.16-0.28 % in metres, so the metric gate
+    would be far too wide for the metric step and pool both surfaces.
     """
     if sparse.uncertainty is None or len(sparse) == 0:
         return sparse
     cfg = config or ConsensusConfig()
-    z = np.asarray(sparse.z_m, np.float64)
-    sigma = np.maximum(np.asarray(sparse.uncertainty, np.float64), MIN_SIGMA)
-    ok = np.isfinite(z) & (z > 0) & np.isfinite(sigma)
+    # The pooled quantity: metres, or q for a camera-independent network.
+    value = np.asarray(sparse.z_m, np.float64)
+    sigma = np.asarray(sparse.uncertainty, np.float64)
+    apparent = sparse.info.get("target") == "apparent"
+    if apparent:
+        if camera is None:
+            raise ValueError("pooling a camera-independent network's readings needs the camera")
+        with np.errstate(divide="ignore", invalid="ignore"):
+            value = camera.apparent_virtual_depth(value)
+            sigma = sigma / camera.depth_sensitivity_to_apparent(value)
+    sigma = np.maximum(sigma, MIN_SIGMA)
+    ok = np.isfinite(value) & (value > 0) & np.isfinite(sigma)
     # Row of each lens of the grid in this sparse depth (-1: not in it).
     row_of = np.full(grid.n_lenses, -1, dtype=np.intp)
     lens = np.asarray(sparse.lens_index, dtype=np.intp)
@@ -92,11 +111,11 @@ def neighbour_consensus(
     sites = grid.axial[lens][:, None, :] + hex_disc_offsets(cfg.radius)[None]
     neighbour = grid.index_of(sites)
     rows = np.where(neighbour >= 0, row_of[np.maximum(neighbour, 0)], -1)
-    rows = np.concatenate([np.arange(len(z))[:, None], rows], axis=1)  # the lens itself first
+    rows = np.concatenate([np.arange(len(value))[:, None], rows], axis=1)  # the lens first
     present = rows >= 0
     r = np.maximum(rows, 0)
     present &= ok[r]
-    inv = np.where(present, 1.0 / np.where(ok[r], z[r], 1.0), 0.0)
+    inv = np.where(present, 1.0 / np.where(ok[r], value[r], 1.0), 0.0)
     s = np.where(present, sigma[r], 1.0)
     centre = inv[:, 0]
     gate = cfg.agreement * np.sqrt(s * s + sigma[:, None] ** 2)
@@ -108,7 +127,16 @@ def neighbour_consensus(
         with np.errstate(divide="ignore", invalid="ignore"):
             pooled = (weight * inv).sum(axis=1) / total
         centre = np.where(total > 0, pooled, centre)
-    z_new = np.where(ok & (total > 0) & (pooled > 0), 1.0 / pooled, z).astype(np.float32)
+    # ``centre`` is each lens's own inverse reading, replaced by the pooled one in every pass
+    # that had agreeing lenses; lenses without a reading keep theirs (NaN).
+    with np.errstate(divide="ignore"):
+        pooled_value = np.where(ok & (centre > 0), 1.0 / centre, value)
+    if apparent:
+        assert camera is not None
+        back = camera.object_distance_from_apparent(pooled_value)
+        z_new = np.where(ok & np.isfinite(back), back, sparse.z_m).astype(np.float32)
+    else:
+        z_new = pooled_value.astype(np.float32)
     info = dict(sparse.info)
     info["consensus"] = {"radius": cfg.radius, "agreement": cfg.agreement,
                          "iterations": cfg.iterations}

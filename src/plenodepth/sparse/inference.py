@@ -396,4 +396,4 @@ def predict(
         net, card, batch, texture_threshold, device, batch_size, max_uncertainty, capture.camera,
         textured_only, mirror,
     )
-    return neighbour_consensus(sparse, capture.grid) if consensus else sparse
+    return neighbour_consensus(sparse, capture.grid, camera=capture.camera) if consensus else sparse
