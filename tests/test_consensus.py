@@ -147,3 +147,25 @@ def test_a_camera_independent_networks_readings_are_pooled_in_virtual_depth() ->
     assert metric_err.max() > 0.06 and metric_err[inner].mean() > 2.0 * v_err[inner].mean()
     with pytest.raises(ValueError, match="needs the camera"):
         neighbour_consensus(readings, grid)
+
+
+def test_predict_writes_pooled_or_own_readings(tmp_path) -> None:  # noqa: ANN001
+    from plenodepth.cli import main
+    from plenodepth.optics import Camera
+    from plenodepth.simulate import Scene, render_capture
+
+    cam = Camera.preset("r5-like").with_sensor(192, 176)
+    render_capture(Scene.slanted_plane(0.7, tilt_x_deg=25.0), cam, samples=2, seed=5).write(
+        tmp_path / "cap"
+    )
+    args = ["predict", str(tmp_path / "cap"), "--prior", "guided", "--device", "cpu"]
+    assert main([*args, "--out", str(tmp_path / "pooled")]) == 0
+    assert main([*args, "--out", str(tmp_path / "own"), "--no-consensus"]) == 0
+    pooled = np.genfromtxt(tmp_path / "pooled" / "sparse.csv", delimiter=",", names=True)
+    own = np.genfromtxt(tmp_path / "own" / "sparse.csv", delimiter=",", names=True)
+    np.testing.assert_array_equal(pooled["kept"], own["kept"])
+    differ = np.isfinite(own["z_m"]) & (np.abs(pooled["z_m"] - own["z_m"]) > 1e-6)
+    assert differ.any()
+    # The dense map reads the lens readings either way.
+    np.testing.assert_array_equal(np.load(tmp_path / "pooled" / "depth.npy"),
+                                  np.load(tmp_path / "own" / "depth.npy"))  # fmt: skip

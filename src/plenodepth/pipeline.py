@@ -436,10 +436,11 @@ class Shot:
         return self.geometric() if key is None else self.lens_readings(key)
 
     def natural(self, source: str = "network") -> NDArray[np.uint8]:
-        """Total-focus image, patch sizes from the source's sparse virtual depths."""
+        """Total-focus image, patch sizes from the source's per-lens readings (before the
+        neighbour consensus, like the solver's evidence: the dense map does not depend on it)."""
         return self.stage(
             f"natural:{source}",
-            lambda: natural_stage(self.capture, self.image(), self.sparse(source),
+            lambda: natural_stage(self.capture, self.image(), self.readings(source),
                                   self.pipeline.device),
         )
 

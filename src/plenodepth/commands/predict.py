@@ -51,6 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also predict each lens's exact lattice mirror and combine the two "
                              "looks: fewer kept-lens errors, twice the network time "
                              "(axis-aligned lattices only)")  # fmt: skip
+    parser.add_argument("--no-consensus", dest="consensus", action="store_false",
+                        help="keep each lens's own network reading in sparse.csv instead of "
+                             "pooling it with its agreeing neighbours")  # fmt: skip
     parser.add_argument("--prior", default="auto",
                         choices=("auto", "depth-anything", "guided", "onnx"),
                         help="relative depth prior; auto falls back to guided offline; onnx "
@@ -129,7 +132,8 @@ def run(args: argparse.Namespace) -> int:
     capture = load_input(args)
     config = PipelineConfig(
         sparse=args.sparse, model=args.model, texture_threshold=args.texture_threshold,
-        max_uncertainty=args.max_uncertainty, mirror_tta=args.mirror_tta, prior=args.prior,
+        max_uncertainty=args.max_uncertainty, mirror_tta=args.mirror_tta,
+        consensus=args.consensus, prior=args.prior,
         prior_model=args.prior_model,
         prior_input_size=args.prior_input_size, prior_output=args.prior_output,
         align=args.align, device=args.device, dense=args.dense,
