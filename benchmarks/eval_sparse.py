@@ -51,7 +51,8 @@ def main() -> None:
     ap.add_argument("--figure", default=None, help="write the sparsification plot here (PNG)")
     args = ap.parse_args()
     cam = resolve_camera("r5-like", args.size)
-    model = resolve_model(args.model)
+    # The shipped default for this camera (mdn-r5-like), as predict and the pipeline choose it.
+    model = resolve_model(args.model, camera=cam)
     pooled: dict[str, dict[str, list[np.ndarray]]] = {}
     for i in range(args.captures):
         seed = args.seed + i
