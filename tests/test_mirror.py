@@ -113,3 +113,20 @@ def test_a_rotated_lattice_gets_no_mirror_and_a_warning() -> None:
     expect = straight.stack_mirror(1)
     assert got is not None and expect is not None
     assert got[0] == expect[0] and np.array_equal(got[1], expect[1])
+
+
+def test_mirror_tta_with_the_geometric_matcher_is_refused_in_one_line(
+    tmp_path, capsys  # noqa: ANN001
+) -> None:
+    from plenodepth.cli import main
+    from plenodepth.errors import PlenodepthError
+    from plenodepth.pipeline import PipelineConfig
+
+    with pytest.raises(PlenodepthError, match="--mirror-tta .* needs --sparse network"):
+        PipelineConfig(sparse="geometric", mirror_tta=True)
+    out = tmp_path / "out"
+    assert main(["predict", str(tmp_path / "nowhere"), "--out", str(out), "--sparse",
+                 "geometric", "--mirror-tta"]) != 0  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--mirror-tta" in err[0] and "--sparse network" in err[0]
+    assert not out.exists()

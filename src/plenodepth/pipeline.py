@@ -94,6 +94,11 @@ class PipelineConfig:
         m = self.max_dense_uncertainty
         if m is not None and not m > 0:
             raise PlenodepthError(f"--max-dense-uncertainty {m}: give a positive relative error")
+        if self.mirror_tta and self.sparse != "network":
+            raise PlenodepthError(
+                f"--mirror-tta mirrors the network's flower stacks: it needs --sparse network, "
+                f"not --sparse {self.sparse}"
+            )
 
 
 @dataclass(frozen=True, eq=False)

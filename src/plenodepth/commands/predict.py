@@ -129,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     check_output(out, "dir", args.force)  # fail before the (long) run, not after it
-    capture = load_input(args)
+    # Conflicting options are a user mistake too: say so before reading any input.
     config = PipelineConfig(
         sparse=args.sparse, model=args.model, texture_threshold=args.texture_threshold,
         max_uncertainty=args.max_uncertainty, mirror_tta=args.mirror_tta,
@@ -145,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
 
         raise PlenodepthError("--max-dense-uncertainty needs the solver's uncertainty: drop "
                               "--dense align")  # fmt: skip
+    capture = load_input(args)
     result = run_pipeline(capture, config)
     for note in result.notes:
         print(f"note: {note}")
