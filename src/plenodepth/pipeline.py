@@ -436,7 +436,7 @@ class Shot:
     def readings(self, source: str = "network") -> SparseDepth:
         """Per-lens evidence of a source for the dense solver: a network's lens readings before
         the neighbour consensus (the solver pools over the image itself, edge-aware; pooled
-        evidence measured 0.1-0.4 points of MARE worse there), the geometric matcher's depths."""
+        evidence measured 0.25-0.4 points of MARE worse there), the geometric matcher's depths."""
         key = _network_key(source)
         return self.geometric() if key is None else self.lens_readings(key)
 
