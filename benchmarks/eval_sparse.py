@@ -57,14 +57,21 @@ def main() -> None:
     for i in range(args.captures):
         seed = args.seed + i
         cap = render_capture(Scene.random(seed, cam), cam, samples=args.samples, seed=seed)
-        # Every lens, the untextured ones too: the "every lens" rows score them (kept lenses are
-        # the same either way).
-        methods = (("network", predict(cap, model, textured_only=False)),
-                   ("geometric", geometric_sparse_depth(cap)))
-        for name, sparse in methods:
+        # The kept rows score what predict gives (textured lenses, pooled by the neighbour
+        # consensus); the "every lens" rows and the curves score the network's own reading of
+        # every lens, the untextured ones too (the same kept lenses either way).
+        geometric = geometric_sparse_depth(cap)
+        methods = (
+            ("network", predict(cap, model), predict(cap, model, textured_only=False,
+                                                     consensus=False)),
+            ("geometric", geometric, geometric),
+        )  # fmt: skip
+        for name, product, sparse in methods:
             g = sparse.gt_at(cap.depth_gt)
-            d = pooled.setdefault(name, {"z": [], "g": [], "k": [], "u": [], "t": [], "c": []})
+            d = pooled.setdefault(name, {"z": [], "zk": [], "g": [], "k": [], "u": [], "t": [],
+                                         "c": []})  # fmt: skip
             d["z"].append(sparse.z_m)
+            d["zk"].append(product.z_m)
             d["g"].append(g)
             d["k"].append(sparse.kept)
             d["t"].append(sparse.texture >= sparse.info.get("texture_threshold", 0.0))
@@ -78,14 +85,14 @@ def main() -> None:
         "seeds": [args.seed, args.seed + args.captures - 1], "model": args.model or "shipped",
     }  # fmt: skip
     for name, d in pooled.items():
-        z, g, k = (np.concatenate(d[c]) for c in ("z", "g", "k"))
-        kept = depth_metrics(z, g, mask=k)
+        z, zk, g, k = (np.concatenate(d[c]) for c in ("z", "zk", "g", "k"))
+        kept = depth_metrics(zk, g, mask=k)
         every = depth_metrics(z, g)
         out[name] = {
             "kept": {key: kept[key] for key in KEYS},
             "all": {key: every[key] for key in KEYS},
             "kept_fraction": float(np.mean(k)),
-            "rmse_by_depth_kept": binned_rmse(z[k], g[k]),
+            "rmse_by_depth_kept": binned_rmse(zk[k], g[k]),
             "sparsification": sparsification_curve(z, g, np.concatenate(d["c"])),
         }
     net, geo = pooled["network"], pooled["geometric"]

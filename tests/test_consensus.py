@@ -113,6 +113,8 @@ def test_config_checks() -> None:
         ConsensusConfig(radius=0)
     with pytest.raises(ValueError, match="agreement"):
         ConsensusConfig(agreement=0.0)
+    with pytest.raises(ValueError, match="iterations"):
+        ConsensusConfig(iterations=0)
 
 
 def test_a_camera_independent_networks_readings_are_pooled_in_virtual_depth() -> None:

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from plenodepth.optics import Camera
-from plenodepth.sparse.target import metres_to_target, target_to_metres
+from plenodepth.sparse.target import metres_to_camera_target, metres_to_target, target_to_metres
 
 PRESETS = ["r5-like", "r12-a", "r29-like", "r42-like"]
 
@@ -49,3 +49,17 @@ def test_uncertainty_converts_by_the_log_derivative(name: str) -> None:
     # A 1 % error in q moves z by (to first order) 1 % times |dln z / dln q|, by differences.
     dz = np.abs(cam.object_distance_from_apparent(q * 1.0001) / z64 - 1.0) / 1e-4
     np.testing.assert_allclose(unc, 0.01 * dz, rtol=1e-3)
+
+
+def test_metres_to_camera_target_inverts_target_to_metres() -> None:
+    cam = Camera.preset("r12-a")
+    q = np.array([2.0, 2.5, 3.5, 6.0])
+    u = np.array([0.02, 0.03, 0.05, 0.1])
+    z, u_m = target_to_metres(q, u, cam, "apparent")
+    assert u_m is not None
+    q_back, u_back = metres_to_camera_target(z, u_m, cam, "apparent")
+    np.testing.assert_allclose(q_back, q, rtol=1e-5)
+    np.testing.assert_allclose(u_back, u, rtol=1e-5)
+    z2, u2 = metres_to_camera_target(z, u_m, None, "metric")  # a metric network: as it is
+    np.testing.assert_array_equal(z2, z)
+    np.testing.assert_array_equal(u2, u_m)

@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 from ..grid import MicrolensGrid
 from ..optics import Camera
 from ..sparse_depth import SparseDepth
+from .target import metres_to_camera_target, target_to_metres
 
 #: Floor of a lens's relative uncertainty in the weights (a network can claim 0.1 %).
 MIN_SIGMA = 0.005
@@ -92,16 +93,11 @@ def neighbour_consensus(
     if sparse.uncertainty is None or len(sparse) == 0:
         return sparse
     cfg = config or ConsensusConfig()
-    # The pooled quantity: metres, or q for a camera-independent network.
-    value = np.asarray(sparse.z_m, np.float64)
-    sigma = np.asarray(sparse.uncertainty, np.float64)
-    apparent = sparse.info.get("target") == "apparent"
-    if apparent:
-        if camera is None:
-            raise ValueError("pooling a camera-independent network's readings needs the camera")
-        with np.errstate(divide="ignore", invalid="ignore"):
-            value = camera.apparent_virtual_depth(value)
-            sigma = sigma / camera.depth_sensitivity_to_apparent(value)
+    # The pooled quantity: the network's own (metres, or q for a camera-independent network).
+    target = str(sparse.info.get("target", "metric"))
+    if target != "metric" and camera is None:
+        raise ValueError("pooling a camera-independent network's readings needs the camera")
+    value, sigma = metres_to_camera_target(sparse.z_m, sparse.uncertainty, camera, target)
     sigma = np.maximum(sigma, MIN_SIGMA)
     ok = np.isfinite(value) & (value > 0) & np.isfinite(sigma)
     # Row of each lens of the grid in this sparse depth (-1: not in it).
@@ -131,12 +127,8 @@ def neighbour_consensus(
     # that had agreeing lenses; lenses without a reading keep theirs (NaN).
     with np.errstate(divide="ignore"):
         pooled_value = np.where(ok & (centre > 0), 1.0 / centre, value)
-    if apparent:
-        assert camera is not None
-        back = camera.object_distance_from_apparent(pooled_value)
-        z_new = np.where(ok & np.isfinite(back), back, sparse.z_m).astype(np.float32)
-    else:
-        z_new = pooled_value.astype(np.float32)
+    back, _ = target_to_metres(pooled_value, None, camera, target)
+    z_new = np.where(ok & np.isfinite(back), back, sparse.z_m).astype(np.float32)
     info = dict(sparse.info)
     info["consensus"] = {"radius": cfg.radius, "agreement": cfg.agreement,
                          "iterations": cfg.iterations}

@@ -95,3 +95,19 @@ def target_to_metres(
     sens = camera.depth_sensitivity_to_apparent(q)
     unc = (np.asarray(uncertainty, dtype=np.float64) * sens).astype(np.float32)
     return z, np.where(np.isfinite(unc), unc, np.inf).astype(np.float32)
+
+
+def metres_to_camera_target(
+    z_m: np.ndarray, uncertainty: np.ndarray, camera: Camera | None, target: str,
+    where: str = "capture",
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Inverse of :func:`target_to_metres`: depths [m] and their relative uncertainty as the
+    network's own quantity on ``camera`` (float64; NaN where no ``q`` exists)."""
+    z = np.asarray(z_m, dtype=np.float64)
+    unc = np.asarray(uncertainty, dtype=np.float64)
+    if target == "metric":
+        return z, unc
+    camera = require_optics(camera, where)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = camera.apparent_virtual_depth(z)
+        return q, unc / camera.depth_sensitivity_to_apparent(q)
